@@ -1,0 +1,208 @@
+"""A 2D laser range finder: analytic ray tracing of circles and segments, and rasterisation of a
+scan into visibility / occupancy grids (the network input of docs/conventions.md).
+
+Everything here works in the sensor frame (origin at the sensor, X forward, Y right). A scene is a
+fixed-size set of circles plus a fixed-size set of line segments (polygon edges, e.g. buildings),
+each with a valid mask, so the same compiled code serves any number of objects up to the maximum.
+
+Rasterisation is cell-centric and uses gathers only. For a cell with centre `c`, `d = |c|` and
+bearing `atan2(c_y, c_x)`, let `k` be the nearest beam (static: it depends on the grid alone),
+`r = ranges[k]` and `e = r * (cos b_k, sin b_k)` the beam's end point. Then
+
+- the cell is **occupied** iff `e` lies inside the closed cell square, `r < max_range` and the
+  bearing is inside the field of view;
+- the cell is **visible** iff it is occupied, or `d < r` (its centre lies in front of the return
+  on its own beam, i.e. the beam traversed it), or it is the sensor cell;
+- everything else (behind a return, outside the field of view, beyond max range) is unobserved.
+
+Notes on the rule. Only the cell's own nearest beam is consulted, so each cell is decided by the
+ray through (within half a beam step of) its centre; with 0.25 deg beams that ray passes within
+`d * 0.0022` of the centre, so a return lands in a cell exactly when it lands in the cell square
+along the line of sight through the centre. Near the sensor (`d ~ 0`) the bearing is ill-defined,
+hence the sensor cell (the cell whose square contains the origin) is forced visible and free. A
+surface seen at grazing incidence can leave a cell with its centre just in front of the surface
+marked free while its neighbour along the beam holds the return; the unoccluded ground truth uses
+cell centres too, so the two stay consistent: an occupied cell is inside or at the boundary
+(one cell) of an object.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from sims.geometry import GridConfig, cell_centres
+
+_EPS = 1e-9
+
+
+@dataclasses.dataclass(frozen=True)
+class LidarConfig:
+    """Beam layout: `n_beams` evenly spaced over `fov_deg`, both ends included, centred ahead.
+
+    The default (1441 beams over 360 deg) is the thesis sensor: 0.25 deg steps, the first beam at
+    -180 deg and the last at +180 deg (the same direction, traced twice). A 270 deg sensor with
+    0.25 deg steps is `LidarConfig(n_beams=1081, fov_deg=270.0)`.
+    """
+
+    n_beams: int = 1441
+    fov_deg: float = 360.0
+
+    @property
+    def step_rad(self) -> float:
+        return float(np.deg2rad(self.fov_deg) / (self.n_beams - 1))
+
+    @property
+    def first_rad(self) -> float:
+        return float(-np.deg2rad(self.fov_deg) / 2.0)
+
+    @property
+    def angles(self) -> np.ndarray:
+        """Beam bearings `(n_beams,)` in radians (0 ahead, positive to the right)."""
+        return (self.first_rad + self.step_rad * np.arange(self.n_beams)).astype(np.float32)
+
+
+@struct.dataclass
+class Scene:
+    """Objects in the sensor frame; invalid entries are ignored."""
+
+    centres: jax.Array  # (N, 2) float32, circle centres (x, y)
+    radii: jax.Array  # (N,) float32
+    circle_valid: jax.Array  # (N,) bool
+    segments: jax.Array  # (M, 2, 2) float32, end points (x, y) of each segment
+    segment_valid: jax.Array  # (M,) bool
+
+    @classmethod
+    def from_circles(cls, centres, radii, valid=None) -> "Scene":
+        centres = jnp.asarray(centres, jnp.float32)
+        n = centres.shape[0]
+        valid = jnp.ones((n,), bool) if valid is None else jnp.asarray(valid, bool)
+        return cls(centres, jnp.broadcast_to(jnp.asarray(radii, jnp.float32), (n,)), valid,
+                   jnp.zeros((0, 2, 2), jnp.float32), jnp.zeros((0,), bool))
+
+    @classmethod
+    def from_segments(cls, segments, valid=None) -> "Scene":
+        segments = jnp.asarray(segments, jnp.float32)
+        m = segments.shape[0]
+        valid = jnp.ones((m,), bool) if valid is None else jnp.asarray(valid, bool)
+        return cls(jnp.zeros((0, 2), jnp.float32), jnp.zeros((0,), jnp.float32),
+                   jnp.zeros((0,), bool), segments, valid)
+
+
+def ray_circle_distances(directions, centres, radii, valid):
+    """Distance along each unit ray from the origin to the first circle boundary.
+
+    Args:
+      directions: (B, 2) unit vectors.
+      centres: (N, 2); radii: (N,); valid: (N,) bool.
+    Returns:
+      (B, N) distances, `inf` for a miss; 0 where the origin lies inside the circle.
+    """
+    t_closest = directions @ centres.T  # (B, N) projection of each centre on each ray
+    miss2 = jnp.sum(centres**2, -1) - t_closest**2  # squared distance from centre to the line
+    half_chord = jnp.sqrt(jnp.maximum(radii**2 - miss2, 0.0))
+    t_near = t_closest - half_chord
+    hit = (miss2 <= radii**2) & (t_near >= 0.0)
+    inside = jnp.sum(centres**2, -1) < radii**2
+    dist = jnp.where(hit, t_near, jnp.inf)
+    dist = jnp.where(inside, 0.0, dist)
+    return jnp.where(valid, dist, jnp.inf)
+
+
+def _cross(a, b):
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def ray_segment_distances(directions, segments, valid):
+    """Distance along each unit ray from the origin to each segment.
+
+    Solves `t u = p + s (q - p)` with `t >= 0`, `0 <= s <= 1`; parallel rays miss.
+
+    Args:
+      directions: (B, 2) unit vectors.
+      segments: (M, 2, 2) end points `p = segments[:, 0]`, `q = segments[:, 1]`.
+      valid: (M,) bool.
+    Returns:
+      (B, M) distances, `inf` for a miss.
+    """
+    p, edge = segments[:, 0], segments[:, 1] - segments[:, 0]  # (M, 2)
+    u = directions[:, None, :]  # (B, 1, 2)
+    denom = _cross(u, edge)  # (B, M)
+    ok = jnp.abs(denom) > _EPS
+    safe = jnp.where(ok, denom, 1.0)
+    t = _cross(p, edge) / safe
+    s = _cross(p[None], u) / safe
+    hit = ok & (t >= 0.0) & (s >= 0.0) & (s <= 1.0) & valid
+    return jnp.where(hit, t, jnp.inf)
+
+
+def scan(cfg: LidarConfig, scene: Scene, max_range):
+    """Ranges of every beam, `(n_beams,)` float32, clipped to `max_range` (a miss reads max)."""
+    angles = cfg.angles
+    directions = jnp.asarray(np.stack([np.cos(angles), np.sin(angles)], -1))
+    hits = jnp.concatenate(
+        [
+            ray_circle_distances(directions, scene.centres, scene.radii, scene.circle_valid),
+            ray_segment_distances(directions, scene.segments, scene.segment_valid),
+        ],
+        axis=1,
+    )
+    return jnp.minimum(jnp.min(hits, axis=1, initial=jnp.inf), max_range).astype(jnp.float32)
+
+
+def _cell_beams(cfg: LidarConfig, grid: GridConfig):
+    """Static per-cell lookups: nearest beam `(H, W)` int32, in-FOV, centre distance, sensor cell."""
+    xy = cell_centres(grid)
+    dist = np.hypot(xy[..., 0], xy[..., 1])
+    bearing = np.arctan2(xy[..., 1], xy[..., 0])
+    k = np.round((bearing - cfg.first_rad) / cfg.step_rad).astype(np.int64)
+    in_fov = (k >= 0) & (k < cfg.n_beams)
+    half = grid.cell_size / 2.0
+    sensor_cell = (np.abs(xy[..., 0]) <= half) & (np.abs(xy[..., 1]) <= half)
+    return np.clip(k, 0, cfg.n_beams - 1).astype(np.int32), in_fov, dist, sensor_cell, xy
+
+
+def rasterise(cfg: LidarConfig, grid: GridConfig, ranges, max_range):
+    """Scan -> `(visibility, occupancy)`, each `(H, W)` float32 in {0, 1}; see the module rule.
+
+    Args:
+      ranges: (n_beams,) from `scan`.
+      max_range: returns at or beyond it are no-hits.
+    """
+    k, in_fov, dist, sensor_cell, xy = _cell_beams(cfg, grid)
+    r = ranges[k]  # (H, W) gather: the range of each cell's own beam
+    angles = cfg.angles[k]
+    end = r[..., None] * jnp.asarray(np.stack([np.cos(angles), np.sin(angles)], -1))
+    half = grid.cell_size / 2.0
+    in_cell = jnp.all(jnp.abs(end - xy) <= half, axis=-1)
+    occupied = in_cell & (r < max_range) & in_fov & ~sensor_cell
+    visible = occupied | ((dist < r) & in_fov) | sensor_cell
+    return visible.astype(jnp.float32), occupied.astype(jnp.float32)
+
+
+class Unoccluded(NamedTuple):
+    occupancy: jax.Array  # (H, W) float32, 1 where a cell centre lies inside a valid circle
+    object_id: jax.Array  # (H, W) int32, index of the (lowest-index) covering circle, -1 if none
+    label: jax.Array  # (H, W) int32, `classes[object_id]`, -1 if none
+
+
+def unoccluded(grid: GridConfig, centres, radii, valid, classes=None) -> Unoccluded:
+    """Ground truth: every cell whose centre lies inside a circle, seen or not.
+
+    Args:
+      centres: (N, 2) sensor frame; radii: (N,); valid: (N,) bool.
+      classes: optional (N,) int32 class of each circle (defaults to 0 for all).
+    """
+    xy = jnp.asarray(cell_centres(grid))  # (H, W, 2)
+    d2 = jnp.sum((xy[:, :, None, :] - centres) ** 2, -1)  # (H, W, N)
+    inside = (d2 <= radii**2) & valid
+    covered = jnp.any(inside, -1)
+    object_id = jnp.where(covered, jnp.argmax(inside, -1), -1).astype(jnp.int32)
+    classes = jnp.zeros(centres.shape[:1], jnp.int32) if classes is None else classes
+    label = jnp.where(covered, jnp.asarray(classes, jnp.int32)[jnp.maximum(object_id, 0)], -1)
+    return Unoccluded(covered.astype(jnp.float32), object_id, label.astype(jnp.int32))
