@@ -12,7 +12,7 @@ import jax.numpy as jnp
 
 
 def bce_with_logits(logits: jax.Array, target: jax.Array) -> jax.Array:
-    """Elementwise binary cross-entropy `-[t log p + (1 - t) log(1 - p)]` with `p = sigmoid(logits)`.
+    """Elementwise binary cross-entropy `-[t log p + (1 - t) log(1 - p)]`, `p = sigmoid(logits)`.
 
     Written as `softplus(z) - t z`, which equals the definition for every real `z` but never forms
     `log(sigmoid(z))` (that underflows to `log(0)` for `z` around -100 in float32). Value and

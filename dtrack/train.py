@@ -1,0 +1,556 @@
+"""A generic, resumable training loop for any `loss_fn(params, batch, key) -> (loss, aux)`.
+
+One jitted, state-donating `train_step` compiled once; validation every `eval_every` steps with
+early stopping on the validation loss; orbax checkpoints from which an interrupted run resumes and
+ends with params bit-identical to an uninterrupted one, because the batch and the PRNG key of every
+step are functions of `(seed, step)` alone.
+
+Steps are counted from 1: "step k" is the k-th optimiser update, after which `state.step == k`;
+history entries, checkpoints and error messages all use this count.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import functools
+import math
+import numbers
+import pathlib
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import orbax.checkpoint as ocp
+from flax import struct
+from tqdm.auto import tqdm
+
+PyTree = Any
+LossFn = Callable[[PyTree, PyTree, jax.Array], tuple[jax.Array, dict[str, jax.Array]]]
+MakeBatch = Callable[[str, np.ndarray], PyTree]
+
+OPTIMIZERS = ("adagrad", "adam", "sgd")
+_RESERVED_METRICS = ("loss", "grad_norm")
+# Config fields that decide the trajectory: a checkpoint only resumes a run that agrees on them.
+_TRAJECTORY_FIELDS = ("batch_size", "optimizer", "learning_rate", "grad_clip", "seed",
+                      "eval_every", "log_every")
+
+
+def _require_int(name, value, minimum, allow_none=False):
+    if allow_none and value is None:
+        return
+    if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < minimum:
+        none = " or None" if allow_none else ""
+        raise ValueError(f"TrainConfig.{name} must be an integer >= {minimum}{none}, got {value!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Hyper-parameters of `fit`; the defaults follow the thesis (Adagrad, lr 0.01, batch 1)."""
+
+    steps: int = 1000
+    """Total optimiser steps of the run (a resumed run counts the steps already done)."""
+    batch_size: int = 1
+    """Training examples per step; an epoch is `n_train // batch_size` steps (the rest dropped)."""
+    optimizer: str = "adagrad"
+    """One of 'adagrad', 'adam', 'sgd'."""
+    learning_rate: float = 0.01
+    """Optimiser step size."""
+    grad_clip: float | None = None
+    """Clip gradients to this global norm before the optimiser; None disables clipping."""
+    eval_every: int = 100
+    """Steps between validation passes (validation happens only at multiples of it)."""
+    patience: int | None = 10
+    """Stop after this many validations without a new best validation loss; None never stops."""
+    ckpt_every: int = 500
+    """Steps between checkpoints (one is also written at the end)."""
+    log_every: int = 50
+    """Steps per logged train-loss window (a window mean is one history entry)."""
+    seed: int = 0
+    """Seed of the epoch shuffles and of the per-step PRNG keys given to `loss_fn`."""
+    max_to_keep: int = 2
+    """Checkpoints kept on disk."""
+
+    def __post_init__(self):
+        _require_int("steps", self.steps, 1)
+        _require_int("batch_size", self.batch_size, 1)
+        _require_int("eval_every", self.eval_every, 1)
+        _require_int("patience", self.patience, 1, allow_none=True)
+        _require_int("ckpt_every", self.ckpt_every, 1)
+        _require_int("log_every", self.log_every, 1)
+        _require_int("seed", self.seed, 0)
+        _require_int("max_to_keep", self.max_to_keep, 1)
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(f"TrainConfig.optimizer must be one of {OPTIMIZERS}, "
+                             f"got {self.optimizer!r}")
+        if not (isinstance(self.learning_rate, numbers.Real) and 0 < self.learning_rate < math.inf):
+            raise ValueError(f"TrainConfig.learning_rate must be a finite number > 0, "
+                             f"got {self.learning_rate!r}")
+        if self.grad_clip is not None and not (
+            isinstance(self.grad_clip, numbers.Real) and 0 < self.grad_clip < math.inf
+        ):
+            raise ValueError(f"TrainConfig.grad_clip must be a finite number > 0 or None, "
+                             f"got {self.grad_clip!r}")
+
+
+@struct.dataclass
+class TrainState:
+    """Everything a resumed run needs; a pytree, donated to and returned by `train_step`."""
+
+    step: jax.Array  # () int32, optimiser updates done
+    params: PyTree
+    opt_state: PyTree
+    key: jax.Array  # (2,) uint32, step k's loss_fn key is fold_in(key, k - 1)
+    best_params: PyTree  # params at best_step (a copy of the initial params before any eval)
+    best_val: jax.Array  # () float32, best validation loss so far, inf before the first eval
+    best_step: jax.Array  # () int32, step of best_params, 0 before the first eval
+    evals_since_best: jax.Array  # () int32, validations since best_val last improved
+    log_sums: dict[str, jax.Array]  # name -> () float32, scalar metrics summed over the window
+    log_count: jax.Array  # () int32, steps in the current log window
+    bad_step: jax.Array  # () int32, first step whose loss or gradient was non-finite, 0 if none
+    bad_loss: jax.Array  # () float32, loss at bad_step
+    bad_grad_norm: jax.Array  # () float32, gradient global norm at bad_step
+
+
+@dataclasses.dataclass(frozen=True)
+class FitResult:
+    """What `fit` returns."""
+
+    params: PyTree
+    """Best params by validation loss; the last params if n_val == 0 or no validation happened."""
+    state: TrainState
+    """Final training state (its `params` are the last ones, not the best)."""
+    history: dict[str, np.ndarray]
+    """'train_step' and 'train/<name>' (window means of every scalar metric, 'train/loss' among
+    them) per log step; 'val_step' and 'val/loss' per validation. Covers resumed parts too."""
+    best_step: int
+    """Step of `params`."""
+    best_val: float
+    """Validation loss of `params`, NaN if they were never validated."""
+    stopped_early: bool
+    """True if `patience` validations passed without improvement (now or in a resumed run)."""
+    steps_run: int
+    """Optimiser steps done in total (`state.step`)."""
+    resumed_from: int
+    """Step of the checkpoint this call started from, 0 for a fresh run."""
+    wall_time: float
+    """Seconds spent in this call."""
+    traces: dict[str, int]
+    """Times `train_step` and `eval_step` were traced (compiled) in this call."""
+
+
+class CountingJit:
+    """`jax.jit(fn, **jit_kwargs)` that counts how often JAX traces `fn`, i.e. compiles it."""
+
+    def __init__(self, fn: Callable, **jit_kwargs):
+        self.traces = 0
+        functools.update_wrapper(self, fn)
+
+        def traced(*args):
+            self.traces += 1
+            return fn(*args)
+
+        self._jitted = jax.jit(traced, **jit_kwargs)
+
+    def __call__(self, *args):
+        return self._jitted(*args)
+
+
+def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
+    """The optimiser of `cfg`, behind a global-norm clip when `cfg.grad_clip` is set."""
+    tx = {"adagrad": optax.adagrad, "adam": optax.adam, "sgd": optax.sgd}[cfg.optimizer]
+    tx = tx(cfg.learning_rate)
+    if cfg.grad_clip is not None:
+        tx = optax.chain(optax.clip_by_global_norm(cfg.grad_clip), tx)
+    return tx
+
+
+@functools.lru_cache(maxsize=4)
+def _epoch_permutation(seed: int, epoch: int, n: int) -> np.ndarray:
+    perm = np.random.default_rng((seed, epoch)).permutation(n)
+    perm.flags.writeable = False
+    return perm
+
+
+def batch_indices(seed: int, step: int, n_train: int, batch_size: int) -> np.ndarray:
+    """Indices of the training examples of step `step` (>= 1), a function of its arguments only.
+
+    Epoch `e` visits the examples in the order `default_rng((seed, e)).permutation(n_train)`, in
+    `n_train // batch_size` batches; the last `n_train % batch_size` of that order are skipped.
+    """
+    steps_per_epoch = n_train // batch_size
+    epoch, j = divmod(step - 1, steps_per_epoch)
+    return _epoch_permutation(seed, epoch, n_train)[j * batch_size:(j + 1) * batch_size].copy()
+
+
+def _scalar_names(metrics_shape: dict) -> tuple[str, ...]:
+    return tuple(sorted(k for k, v in metrics_shape.items() if getattr(v, "shape", None) == ()))
+
+
+def _keys(seed: int) -> tuple[jax.Array, jax.Array]:
+    """Independent base keys of the training steps and of the validation passes."""
+    train_key, eval_key = jax.random.split(jax.random.PRNGKey(seed))
+    return train_key, eval_key
+
+
+def _i32(value) -> jax.Array:
+    return jnp.array(value, jnp.int32)
+
+
+def _f32(value) -> jax.Array:
+    return jnp.array(value, jnp.float32)
+
+
+def _strong_copy(x) -> jax.Array:
+    # A fresh, non-weakly-typed buffer: the caller's arrays are never donated, and the first
+    # step's output has the same types as its input (no second compile).
+    x = jnp.asarray(x)
+    return jnp.array(x, dtype=x.dtype)
+
+
+def init_state(params: PyTree, tx: optax.GradientTransformation, seed: int,
+               log_names: tuple[str, ...]) -> TrainState:
+    """Fresh state at step 0; `log_names` are the scalar metrics summed per log window."""
+    params = jax.tree.map(_strong_copy, params)
+    return TrainState(
+        step=_i32(0), params=params, opt_state=tx.init(params), key=_keys(seed)[0],
+        best_params=jax.tree.map(jnp.copy, params), best_val=_f32(jnp.inf), best_step=_i32(0),
+        evals_since_best=_i32(0), log_sums={name: _f32(0) for name in log_names},
+        log_count=_i32(0), bad_step=_i32(0), bad_loss=_f32(0), bad_grad_norm=_f32(0),
+    )
+
+
+def make_train_step(loss_fn: LossFn, tx: optax.GradientTransformation,
+                    log_every: int) -> CountingJit:
+    """`train_step(state, batch) -> (state, metrics)`, jitted with the state donated.
+
+    The PRNG key of `loss_fn` is derived inside from `(state.key, state.step)`, so the step
+    needs no key argument and a resumed run draws the same keys. Non-finite loss or gradients
+    set `bad_step` once (the first occurrence) without any host transfer; `fit` reads it at its
+    sync points. `metrics` are `{'loss', 'grad_norm', **aux}` of this step.
+    """
+
+    def train_step(state: TrainState, batch: PyTree):
+        key = jax.random.fold_in(state.key, state.step)
+        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch, key)
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        step = state.step + 1
+        grad_norm = optax.tree.norm(grads)
+        metrics = {**aux, "loss": loss, "grad_norm": grad_norm}
+        new_window = state.step % log_every == 0
+        log_sums = {k: jnp.where(new_window, 0.0, s) + metrics[k].astype(jnp.float32)
+                    for k, s in state.log_sums.items()}
+        first_bad = (state.bad_step == 0) & ~(jnp.isfinite(loss) & jnp.isfinite(grad_norm))
+        state = state.replace(
+            step=step, params=params, opt_state=opt_state, log_sums=log_sums,
+            log_count=jnp.where(new_window, 0, state.log_count) + 1,
+            bad_step=jnp.where(first_bad, step, state.bad_step),
+            bad_loss=jnp.where(first_bad, loss.astype(jnp.float32), state.bad_loss),
+            bad_grad_norm=jnp.where(first_bad, grad_norm.astype(jnp.float32),
+                                    state.bad_grad_norm),
+        )
+        return state, metrics
+
+    return CountingJit(train_step, donate_argnums=0)
+
+
+def _record_eval(state: TrainState, val_loss: jax.Array) -> TrainState:
+    """Keep the params if `val_loss` beats the best so far; count validations since the best."""
+    improved = val_loss < state.best_val
+    pick = functools.partial(jnp.where, improved)
+    return state.replace(
+        best_params=jax.tree.map(pick, state.params, state.best_params),
+        best_val=pick(val_loss.astype(jnp.float32), state.best_val),
+        best_step=pick(state.step, state.best_step),
+        evals_since_best=jnp.where(improved, 0, state.evals_since_best + 1),
+    )
+
+
+def evaluate(eval_step: Callable, params: PyTree, make_batch: MakeBatch, n_val: int,
+             batch_size: int, key: jax.Array) -> jax.Array:
+    """Mean validation loss over examples `0..n_val-1`, batch losses weighted by batch size.
+
+    Returns a device scalar (no host sync); the last batch may be smaller (one more compile).
+    """
+    total = jnp.zeros((), jnp.float32)
+    for i, start in enumerate(range(0, n_val, batch_size)):
+        indices = np.arange(start, min(start + batch_size, n_val))
+        loss = eval_step(params, make_batch("val", indices), jax.random.fold_in(key, i))
+        total = total + loss.astype(jnp.float32) * len(indices)
+    return total / n_val
+
+
+def _raise_if_bad(state: TrainState, cfg: TrainConfig, last_ckpt: int | None) -> None:
+    bad = jax.device_get((state.bad_step, state.bad_loss, state.bad_grad_norm))
+    bad_step, loss, grad_norm = (x.item() for x in bad)
+    if bad_step:
+        saved = f" The last checkpoint is step {last_ckpt}." if last_ckpt else ""
+        raise FloatingPointError(
+            f"non-finite training loss at step {bad_step}: loss={loss}, gradient norm={grad_norm}. "
+            f"Try a lower learning_rate (now {cfg.learning_rate}) or set grad_clip "
+            f"(now {cfg.grad_clip}), and check the data of that step "
+            f"(train.batch_indices(seed={cfg.seed}, step={bad_step}, ...)).{saved}"
+        )
+
+
+class _Checkpoints:
+    """Orbax `CheckpointManager` holding the state (arrays) and a JSON record (history, config)."""
+
+    def __init__(self, directory, cfg: TrainConfig):
+        options = ocp.CheckpointManagerOptions(
+            create=True,
+            preservation_policy=ocp.checkpoint_managers.LatestN(n=cfg.max_to_keep),
+        )
+        self.manager = ocp.CheckpointManager(pathlib.Path(directory).resolve(), options=options)
+        self.last_saved = self.manager.latest_step()
+
+    def restore(self, abstract_state: TrainState, run_id: dict) -> tuple[TrainState, dict] | None:
+        """Latest (state, record), after checking the record against `run_id`; None if empty."""
+        step = self.manager.latest_step()
+        if step is None:
+            return None
+        record = self.manager.restore(step, args=ocp.args.Composite(
+            record=ocp.args.JsonRestore())).record
+        _check_record(record.get("run", {}), run_id, self.manager.directory)
+        try:
+            state = self.manager.restore(step, args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(abstract_state))).state
+        except (ValueError, KeyError, TypeError) as err:
+            raise ValueError(
+                f"checkpoint step {step} in {self.manager.directory} does not match this run's "
+                f"initial state (other model, optimizer or loss aux?); use a fresh ckpt_dir"
+            ) from err
+        return state, record
+
+    def save(self, step: int, state: TrainState, record: dict) -> None:
+        if step == self.last_saved:
+            return
+        # Deep copy: the JSON is written in the background while the host history grows.
+        self.manager.save(step, args=ocp.args.Composite(
+            state=ocp.args.StandardSave(state), record=ocp.args.JsonSave(copy.deepcopy(record))))
+        self.last_saved = step
+
+    def close(self) -> None:
+        self.manager.wait_until_finished()
+        self.manager.close()
+
+
+def _check_record(record: dict, expected: dict, directory) -> None:
+    mismatched = {k: (record.get(k), v) for k, v in expected.items() if record.get(k) != v}
+    if mismatched:
+        detail = ", ".join(f"{k}: checkpoint {old!r} vs now {new!r}"
+                           for k, (old, new) in mismatched.items())
+        raise ValueError(f"checkpoint in {directory} comes from a different run ({detail}); "
+                         f"resume with the same settings or use a fresh ckpt_dir")
+
+
+def _validate_fit_args(n_train, n_val, cfg, val_batch_size):
+    if not isinstance(cfg, TrainConfig):
+        raise TypeError(f"cfg must be a TrainConfig, got {type(cfg).__name__}")
+    if not isinstance(n_train, numbers.Integral) or n_train < cfg.batch_size:
+        raise ValueError(f"n_train must be an integer >= batch_size ({cfg.batch_size}), "
+                         f"got {n_train!r}")
+    if not isinstance(n_val, numbers.Integral) or n_val < 0:
+        raise ValueError(f"n_val must be an integer >= 0, got {n_val!r}")
+    if val_batch_size is not None and (not isinstance(val_batch_size, numbers.Integral)
+                                       or val_batch_size < 1):
+        raise ValueError(f"val_batch_size must be an integer >= 1 or None, got {val_batch_size!r}")
+
+
+def _log_names(loss_fn, params, batch) -> tuple[str, ...]:
+    """Scalar metric names of `loss_fn`, checked on shapes only (nothing runs)."""
+    loss, aux = jax.eval_shape(loss_fn, params, batch, jax.random.PRNGKey(0))
+    if getattr(loss, "shape", None) != ():
+        raise ValueError(f"loss_fn must return (scalar loss, aux dict), got loss of shape "
+                         f"{getattr(loss, 'shape', type(loss))}")
+    if not isinstance(aux, dict) or set(aux) & set(_RESERVED_METRICS):
+        raise ValueError(f"loss_fn's aux must be a dict without the keys {_RESERVED_METRICS}, "
+                         f"got {aux if not isinstance(aux, dict) else sorted(aux)}")
+    return _scalar_names({**aux, "loss": loss, "grad_norm": loss})
+
+
+def fit(
+    init_params: PyTree,
+    loss_fn: LossFn,
+    make_batch: MakeBatch,
+    n_train: int,
+    n_val: int,
+    cfg: TrainConfig,
+    *,
+    ckpt_dir: str | pathlib.Path | None = None,
+    progress: bool = True,
+    val_batch_size: int | None = None,
+) -> FitResult:
+    """Train `init_params` on `loss_fn`, resuming from `ckpt_dir` if it holds a checkpoint.
+
+    Args:
+      init_params: initial parameter pytree (copied, never modified).
+      loss_fn: `(params, batch, key) -> (loss, aux)`, pure and jittable; `loss` a scalar, `aux` a
+        dict of metrics (its scalar entries are averaged per log window into the history).
+      make_batch: `(split, indices) -> batch`, split 'train' or 'val', `indices` a numpy int
+        array; the batch pytree may be numpy or device arrays.
+      n_train: training examples; step k uses `batch_indices(cfg.seed, k, n_train, batch_size)`.
+      n_val: validation examples, all scored every `cfg.eval_every` steps; 0 disables validation
+        and early stopping (the result then holds the last params).
+      cfg: hyper-parameters.
+      ckpt_dir: checkpoint directory; None trains without checkpoints.
+      progress: show a tqdm bar (window-mean loss, last validation loss, ETA).
+      val_batch_size: examples per validation batch, `cfg.batch_size` by default.
+
+    Raises:
+      FloatingPointError: a training loss or gradient, or a validation loss, is non-finite; the
+        message names the first bad step. Checked at every log, validation and checkpoint step and
+        at the end; nothing after the bad step is checkpointed.
+      ValueError: invalid arguments, or a checkpoint from a run with other settings.
+    """
+    start_time = time.perf_counter()
+    _validate_fit_args(n_train, n_val, cfg, val_batch_size)
+    val_batch_size = val_batch_size or cfg.batch_size
+    tx = make_optimizer(cfg)
+    first_batch = make_batch("train", batch_indices(cfg.seed, 1, n_train, cfg.batch_size))
+    log_names = _log_names(loss_fn, init_params, first_batch)
+    make_init = functools.partial(init_state, tx=tx, seed=cfg.seed, log_names=log_names)
+    run_id = {k: _json_number(getattr(cfg, k)) for k in _TRAJECTORY_FIELDS}
+    run_id.update(n_train=int(n_train), n_val=int(n_val), val_batch_size=int(val_batch_size))
+    history = {"train_step": [], **{f"train/{name}": [] for name in log_names},
+               "val_step": [], "val/loss": []}
+    ckpts = _Checkpoints(ckpt_dir, cfg) if ckpt_dir is not None else None
+    try:
+        abstract = jax.eval_shape(make_init, init_params)
+        restored = ckpts.restore(abstract, run_id) if ckpts else None
+        if restored is None:
+            state, resumed_from = make_init(init_params), 0
+        else:
+            state, record = restored
+            history, resumed_from = record["history"], int(state.step)
+            first_batch = None
+        loop = _Loop(cfg, loss_fn, tx, make_batch, n_train, n_val, val_batch_size, ckpts,
+                     history, run_id, progress)
+        state, stopped_early = loop.run(state, first_batch)
+    finally:
+        if ckpts:
+            ckpts.close()
+    return _result(state, history, n_val, stopped_early, resumed_from, start_time, loop.traces)
+
+
+class _Loop:
+    """The step loop of `fit`: train, log, validate, checkpoint, with host syncs only there."""
+
+    def __init__(self, cfg, loss_fn, tx, make_batch, n_train, n_val, val_batch_size, ckpts,
+                 history, run_id, progress):
+        self.cfg, self.make_batch, self.n_train, self.n_val = cfg, make_batch, n_train, n_val
+        self.val_batch_size, self.ckpts, self.history = val_batch_size, ckpts, history
+        self.run_id, self.progress = run_id, progress
+        self.train_step = make_train_step(loss_fn, tx, cfg.log_every)
+        self.eval_step = CountingJit(functools.partial(_loss_only, loss_fn))
+        self.record_eval = jax.jit(_record_eval, donate_argnums=0)
+        self.eval_key = _keys(cfg.seed)[1]
+        self.postfix = {}
+
+    @property
+    def traces(self) -> dict[str, int]:
+        return {"train_step": self.train_step.traces, "eval_step": self.eval_step.traces}
+
+    def run(self, state: TrainState, first_batch) -> tuple[TrainState, bool]:
+        cfg = self.cfg
+        step = int(state.step)
+        stopped = self._patience_exhausted(int(state.evals_since_best))
+        bar = tqdm(total=cfg.steps, initial=step, disable=not self.progress, unit="step",
+                   desc="fit", dynamic_ncols=True)
+        try:
+            batch = first_batch
+            while step < cfg.steps and not stopped:
+                if batch is None:
+                    batch = self.make_batch(
+                        "train", batch_indices(cfg.seed, step + 1, self.n_train, cfg.batch_size))
+                state, _ = self.train_step(state, batch)
+                batch, step = None, step + 1
+                bar.update()
+                state, stopped = self._sync_point(state, step, bar)
+            _raise_if_bad(state, cfg, self.last_ckpt)
+            self._save(step, state)
+        finally:
+            bar.close()
+        return state, stopped
+
+    def _sync_point(self, state, step, bar):
+        """Host work of step `step`, if it is a log, validation, checkpoint or final step."""
+        cfg = self.cfg
+        log = step % cfg.log_every == 0
+        val = self.n_val > 0 and step % cfg.eval_every == 0
+        ckpt = self.ckpts is not None and step % cfg.ckpt_every == 0
+        if not (log or val or ckpt or step == cfg.steps):
+            return state, False
+        _raise_if_bad(state, cfg, self.last_ckpt)
+        if log:
+            self._log(state, step)
+        stopped = False
+        if val:
+            state, stopped = self._validate(state, step)
+        if ckpt or stopped:
+            self._save(step, state)
+        bar.set_postfix(self.postfix, refresh=False)
+        return state, stopped
+
+    def _log(self, state, step):
+        sums, count = jax.device_get((state.log_sums, state.log_count))
+        self.history["train_step"].append(step)
+        for name, total in sums.items():
+            self.history[f"train/{name}"].append(float(total) / int(count))
+        self.postfix["loss"] = f"{self.history['train/loss'][-1]:.4g}"
+
+    def _validate(self, state, step):
+        val = evaluate(self.eval_step, state.params, self.make_batch, self.n_val,
+                       self.val_batch_size, self.eval_key)
+        state = self.record_eval(state, val)
+        val, since = (x.item() for x in jax.device_get((val, state.evals_since_best)))
+        if not math.isfinite(val):
+            raise FloatingPointError(
+                f"non-finite validation loss at step {step}: {val} (training loss and gradients "
+                f"were finite). Check the validation data, or try a lower learning_rate "
+                f"(now {self.cfg.learning_rate}) or set grad_clip (now {self.cfg.grad_clip}).")
+        self.history["val_step"].append(step)
+        self.history["val/loss"].append(val)
+        self.postfix["val"] = f"{val:.4g}"
+        return state, self._patience_exhausted(since)
+
+    @property
+    def last_ckpt(self) -> int | None:
+        return self.ckpts.last_saved if self.ckpts is not None else None
+
+    def _patience_exhausted(self, evals_since_best: int) -> bool:
+        patience = self.cfg.patience
+        return self.n_val > 0 and patience is not None and evals_since_best >= patience
+
+    def _save(self, step, state):
+        if self.ckpts is not None:
+            self.ckpts.save(step, state, {"run": self.run_id, "history": self.history})
+
+
+def _json_number(value):
+    """Plain Python numbers for the JSON record (NumPy scalars pass the config checks too)."""
+    if isinstance(value, numbers.Integral):
+        return int(value)
+    return float(value) if isinstance(value, numbers.Real) else value
+
+
+def _loss_only(loss_fn, params, batch, key):
+    return loss_fn(params, batch, key)[0]
+
+
+def _result(state, history, n_val, stopped_early, resumed_from, start_time, traces) -> FitResult:
+    step, best_step, best_val = (x.item() for x in
+                                 jax.device_get((state.step, state.best_step, state.best_val)))
+    if n_val == 0 or best_step == 0:
+        params, best_step, best_val = state.params, step, math.nan
+    else:
+        params = state.best_params
+    return FitResult(
+        params=params, state=state, history={k: np.asarray(v) for k, v in history.items()},
+        best_step=best_step, best_val=best_val, stopped_early=stopped_early, steps_run=step,
+        resumed_from=resumed_from, wall_time=time.perf_counter() - start_time, traces=traces,
+    )
