@@ -1,0 +1,224 @@
+"""The public, pure-functional Deep Tracking filter: what a robot imports.
+
+    import jax
+    from dtrack import filter as dt
+
+    cfg = dt.build("GRU3_VO", grid_shape=(45, 45), cell_size=1.0)
+    params = dt.init_params(jax.random.key(0), cfg)        # or restore trained ones
+    state = dt.init_state(cfg)
+    for obs, ego in stream:                                  # obs (45, 45, 2), ego (3,)
+        state, occupancy = dt.step(cfg, params, state, obs, ego)
+    future = dt.predict(cfg, params, state, n_steps=10, ego=planned_motion)  # (10, 45, 45)
+
+Frames and shapes (see docs/conventions.md):
+  * `obs` is `(..., H, W, 2)`: channel 0 visibility, channel 1 occupancy, float in {0, 1}; rows
+    run against the sensor's X axis (X forward = up), columns along Y (right). A blanked (missing)
+    input is all zeros, which is how `predict` rolls the filter forward.
+  * `ego` is `(..., 3)` = (dx, dy, dtheta): the sensor pose at this step in the sensor frame of the
+    previous step (T_{t-1,t}), metres and radians. Models with `ego_warp` first move their hidden
+    state into the new frame by bilinear sampling (thesis Algorithm 3), then update it.
+  * Outputs are occupancy probabilities `(..., H, W)` (`*_logits` variants give logits).
+  * Leading batch dims are allowed everywhere and handled natively (no vmap needed).
+
+Everything is a pure function of `(cfg, params, state, inputs)`; `cfg` is a hashable
+`TrackerConfig` (static under jit). The time loop of `run` is a visible `lax.scan`.
+"""
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from dtrack import cell as _cell
+from dtrack.configs import NAMES, TrackerConfig, build
+from dtrack.warp import warp as _warp
+
+State = tuple  # per layer (..., H, W, C_l)
+
+__all__ = ["NAMES", "TrackerConfig", "build", "init_params", "init_state", "step",
+           "step_logits", "run", "run_logits", "predict", "blank_inputs", "sequence_loss",
+           "count_params"]
+
+
+def init_params(key: jax.Array, cfg: TrackerConfig) -> dict:
+    """Freshly initialised parameters of the tracker `cfg` (a pytree of float32 arrays)."""
+    return _cell.init_cell(key, cfg)
+
+
+def count_params(params: dict) -> int:
+    return _cell.count_params(params)
+
+
+def init_state(cfg: TrackerConfig, batch_shape: tuple[int, ...] = ()) -> State:
+    """The empty belief: zero hidden maps, one `(*batch_shape, H, W, C_l)` array per layer."""
+    return tuple(jnp.zeros((*batch_shape, *cfg.grid_shape, c), jnp.float32)
+                 for c in cfg.hidden_features)
+
+
+# ----------------------------------------------------------------------------- validation
+def _concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _check_obs(cfg: TrackerConfig, obs, name: str = "obs", time_axis: bool = False) -> None:
+    obs_shape = tuple(np.shape(obs))
+    want = (*cfg.grid_shape, cfg.input_channels)
+    min_rank = 4 if time_axis else 3
+    if len(obs_shape) < min_rank or obs_shape[-3:] != want:
+        lead = "(..., T, " if time_axis else "(..., "
+        raise ValueError(f"{name} must have shape {lead}{want[0]}, {want[1]}, {want[2]}) for "
+                         f"model {cfg.name!r} (visibility, occupancy last), got {obs_shape}")
+    if _concrete(obs) and not np.isfinite(np.asarray(obs)).all():
+        raise ValueError(f"{name} contains NaN or infinite values; observations must be finite "
+                         f"grids in [0, 1]")
+
+
+def _check_ego(cfg: TrackerConfig, ego, lead: tuple[int, ...], name: str = "ego") -> None:
+    if ego is None:
+        if cfg.ego_warp:
+            raise ValueError(f"model {cfg.name!r} warps its state by the ego-motion: pass {name} "
+                             f"with shape {lead + (3,)} (dx, dy, dtheta per step)")
+        return
+    if tuple(np.shape(ego)) != lead + (3,):
+        raise ValueError(f"{name} must have shape {lead + (3,)} = (dx [m], dy [m], dtheta [rad]) "
+                         f"matching the observations, got {tuple(np.shape(ego))}")
+    if _concrete(ego) and not np.isfinite(np.asarray(ego)).all():
+        raise ValueError(f"{name} contains NaN or infinite values: {np.asarray(ego)}")
+
+
+def _check_state(cfg: TrackerConfig, state, lead: tuple[int, ...]) -> None:
+    shapes = tuple(tuple(np.shape(h)) for h in state)
+    want = tuple(lead + (*cfg.grid_shape, c) for c in cfg.hidden_features)
+    if shapes != want:
+        raise ValueError(f"state must be per-layer arrays of shapes {want} for model {cfg.name!r}"
+                         f", got {shapes}; create it with init_state(cfg, batch_shape)")
+
+
+# ----------------------------------------------------------------------------- core maths
+def _warp_state(cfg: TrackerConfig, state: State, ego: jax.Array) -> State:
+    """Move every hidden map into the new sensor frame (one bilinear warp of the stacked maps)."""
+    stacked = jnp.concatenate(state, -1)
+    lead = stacked.shape[:-3]
+    flat = stacked.reshape((-1,) + stacked.shape[-3:])
+    warped = jax.vmap(lambda h, e: _warp(h, e, cell_size=cfg.cell_size))(
+        flat, ego.reshape(-1, 3))
+    warped = warped.reshape(lead + warped.shape[1:])
+    splits = np.cumsum(cfg.hidden_features)[:-1].tolist()
+    return tuple(jnp.split(warped, splits, axis=-1))
+
+
+def _step(cfg: TrackerConfig, params: dict, state: State, obs: jax.Array,
+          ego: jax.Array | None) -> tuple[State, jax.Array]:
+    if cfg.ego_warp:
+        state = _warp_state(cfg, state, ego)
+    state = _cell.cell_update(params, state, obs, cfg)
+    return state, _cell.decode(params, state, cfg)
+
+
+def _run(cfg: TrackerConfig, params: dict, state: State, obs: jax.Array,
+         ego: jax.Array | None, unroll: bool | int = 1) -> tuple[jax.Array, State]:
+    """obs (..., T, H, W, C) -> logits (..., T, H, W); the time loop is a lax.scan (`unroll`
+    only exists for the scan-versus-unrolled benchmark)."""
+    t_axis = obs.ndim - 4
+    xs = (jnp.moveaxis(obs, t_axis, 0),
+          None if ego is None else jnp.moveaxis(ego, ego.ndim - 2, 0))
+
+    def body(carry, x):
+        o, e = x
+        carry, logits = _step(cfg, params, carry, o, e)
+        return carry, logits
+
+    state, logits = lax.scan(body, state, xs, unroll=unroll)
+    return jnp.moveaxis(logits, 0, t_axis), state
+
+
+_step_jit = jax.jit(_step, static_argnums=0)
+_run_jit = jax.jit(_run, static_argnums=(0, 5))
+
+
+# ----------------------------------------------------------------------------- public API
+def step_logits(cfg: TrackerConfig, params: dict, state: State, obs, ego=None):
+    """Like `step` but returns occupancy logits."""
+    _check_obs(cfg, obs)
+    lead = tuple(np.shape(obs))[:-3]
+    _check_state(cfg, state, lead)
+    _check_ego(cfg, ego, lead)
+    ego = None if not cfg.ego_warp else jnp.asarray(ego, jnp.float32)
+    return _step_jit(cfg, params, tuple(state), jnp.asarray(obs, jnp.float32), ego)
+
+
+def step(cfg: TrackerConfig, params: dict, state: State, obs, ego=None):
+    """One filter update: returns `(new_state, occupancy probabilities (..., H, W))`.
+
+    Args:
+      state: from `init_state` or a previous `step`.
+      obs: `(..., H, W, 2)` visibility and occupancy grids of this time step (zeros = no input).
+      ego: `(..., 3)` motion since the previous step (required for `ego_warp` models, ignored
+        by the others).
+    """
+    state, logits = step_logits(cfg, params, state, obs, ego)
+    return state, jax.nn.sigmoid(logits)
+
+
+def run_logits(cfg: TrackerConfig, params: dict, obs, ego=None, state: State | None = None):
+    """Filter a whole sequence: obs `(..., T, H, W, 2)`, ego `(..., T, 3)` ->
+    `(logits (..., T, H, W), final_state)`."""
+    _check_obs(cfg, obs, time_axis=True)
+    shape = tuple(np.shape(obs))
+    lead = shape[:-4]
+    _check_ego(cfg, ego, shape[:-3])
+    if state is None:
+        state = init_state(cfg, lead)
+    _check_state(cfg, state, lead)
+    ego = None if not cfg.ego_warp else jnp.asarray(ego, jnp.float32)
+    return _run_jit(cfg, params, tuple(state), jnp.asarray(obs, jnp.float32), ego)
+
+
+def run(cfg: TrackerConfig, params: dict, obs, ego=None, state: State | None = None):
+    """Filter a whole sequence with `lax.scan`; returns `(probabilities (..., T, H, W), state)`.
+    Equal to calling `step` in a Python loop."""
+    logits, state = run_logits(cfg, params, obs, ego, state)
+    return jax.nn.sigmoid(logits), state
+
+
+def predict(cfg: TrackerConfig, params: dict, state: State, n_steps: int, ego=None):
+    """Predict `n_steps` ahead from `state` with blanked (all-zero) inputs.
+
+    ego: `(..., n_steps, 3)` expected motion of the sensor for each future step (e.g. from the
+      planner); required for `ego_warp` models. Returns probabilities `(..., n_steps, H, W)`.
+    """
+    if int(n_steps) < 1:
+        raise ValueError(f"n_steps must be >= 1, got {n_steps}")
+    lead = tuple(np.shape(state[0]))[:-3]
+    obs = jnp.zeros((*lead, int(n_steps), *cfg.grid_shape, cfg.input_channels), jnp.float32)
+    probs, _ = run(cfg, params, obs, ego, state)
+    return probs
+
+
+def blank_inputs(obs: jax.Array, shown: jax.Array) -> jax.Array:
+    """Zero the inputs of the steps where `shown` (T,) is False; obs `(..., T, H, W, C)`."""
+    return obs * shown.astype(obs.dtype)[:, None, None, None]
+
+
+def sequence_loss(cfg: TrackerConfig, params: dict, batch: dict,
+                  unroll: bool | int = 1) -> tuple[jax.Array, dict]:
+    """Self-supervised tracking loss (thesis 2.2.5): the filter sees the observations where
+    `batch['shown']` is True and all-zero inputs elsewhere; the loss at *every* step is the binary
+    cross-entropy against the observed occupancy, counted only on cells visible in that
+    (un-blanked) frame.
+
+    batch: `visibility`, `occupancy` `(B, T, H, W)`, `shown` `(T,)` bool, and `ego` `(B, T, 3)`.
+    Returns the mean loss and `{'logits': (B, T, H, W)}`. Not input-checked: it is jitted inside
+    the training loop; `experiments` build the batches.
+    """
+    from dtrack.losses import masked_bce
+
+    vis, occ = batch["visibility"], batch["occupancy"]
+    obs = blank_inputs(jnp.stack([vis, occ], -1), batch["shown"])
+    state = init_state(cfg, vis.shape[:-3])
+    ego = batch.get("ego") if cfg.ego_warp else None
+    logits, _ = _run(cfg, params, state, obs, ego, unroll)
+    return masked_bce(logits, occ, vis), {"logits": logits}

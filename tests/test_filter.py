@@ -1,0 +1,137 @@
+"""The public filter API: shapes, scan == Python loop, blanking, ego handling, input errors."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dtrack import filter as dt
+from dtrack.configs import NAMES, build
+
+GRID = (12, 12)
+
+
+def _obs(key, lead, t=None):
+    shape = (*lead, *(() if t is None else (t,)), *GRID)
+    vis = (jax.random.uniform(key, shape) > 0.3).astype(jnp.float32)
+    occ = vis * (jax.random.uniform(jax.random.fold_in(key, 1), shape) > 0.8)
+    return jnp.stack([vis, occ], -1)
+
+
+def _setup(name, **kw):
+    cfg = build(name, grid_shape=GRID, cell_size=0.5, **kw)
+    return cfg, dt.init_params(jax.random.key(0), cfg)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_every_named_config_steps_with_right_shapes(name):
+    cfg, params = _setup(name)
+    state = dt.init_state(cfg, (2,))
+    ego = jnp.zeros((2, 3)) if cfg.ego_warp else None
+    new, prob = dt.step(cfg, params, state, _obs(jax.random.key(1), (2,)), ego)
+    assert prob.shape == (2, *GRID) and prob.dtype == jnp.float32
+    assert [h.shape for h in new] == [(2, *GRID, c) for c in cfg.hidden_features]
+    assert bool(jnp.all((prob > 0) & (prob < 1)))
+
+
+def test_receptive_fields_match_thesis():
+    # Thesis 4.3: 7x7 (ker3), 13x13 (ker5), 19x19 (ker7), 15x15 (dilated 3x3), 19x19 (_A).
+    rf = {n: build(n).receptive_field for n in
+          ["GRU3_16_ker3", "GRU3_16_ker5", "GRU3_16_ker7", "GRU3DilConv_16", "GRU3DilConv_16_A"]}
+    assert rf == {"GRU3_16_ker3": 7, "GRU3_16_ker5": 13, "GRU3_16_ker7": 19,
+                  "GRU3DilConv_16": 15, "GRU3DilConv_16_A": 19}
+
+
+def test_dilation_cuts_parameters_about_threefold():
+    p = lambda n: dt.count_params(dt.init_params(jax.random.key(0), build(n, grid_shape=GRID)))
+    ratio = p("GRU3_16_ker5") / p("GRU3DilConv_16")
+    assert 2.3 < ratio < 3.2  # "a parameter factor reduction of nearly 3"
+
+
+def test_static_biases_are_per_pixel():
+    cfg, params = _setup("GRU3DilConvBias_48")
+    assert params["layers"][0]["b_gates"].shape == (*GRID, 32)
+    assert params["layers"][2]["b_cand"].shape == (*GRID, 16)
+    assert params["decoder"]["w"].shape[2] == 48  # full hidden state decoded
+
+
+@pytest.mark.parametrize("name", ["GRU3_VO", "GRU3_no_VO", "RNN16_encoder"])
+def test_step_loop_equals_scanned_run(name):
+    cfg, params = _setup(name)
+    obs = _obs(jax.random.key(2), (2,), t=5)
+    ego = jax.random.normal(jax.random.key(3), (2, 5, 3)) * jnp.array([0.5, 0.5, 0.3])
+    probs, final = dt.run(cfg, params, obs, ego)
+    state = dt.init_state(cfg, (2,))
+    for t in range(5):
+        state, p = dt.step(cfg, params, state, obs[:, t], ego[:, t])
+        np.testing.assert_allclose(p, probs[:, t], atol=1e-5)
+    for a, b in zip(state, final):
+        np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+def test_blanked_inputs_do_not_reach_the_filter_and_predict_rolls_forward():
+    cfg, params = _setup("GRU3_VO")
+    obs = _obs(jax.random.key(4), (), t=8)
+    ego = jax.random.normal(jax.random.key(5), (8, 3)) * 0.3
+    shown = jnp.arange(8) < 4
+    other = obs.at[4:].set(1.0 - obs[4:])  # different observations in the blanked span
+    a, _ = dt.run(cfg, params, dt.blank_inputs(obs, shown), ego)
+    b, _ = dt.run(cfg, params, dt.blank_inputs(other, shown), ego)
+    np.testing.assert_array_equal(a, b)
+    _, state = dt.run(cfg, params, obs[:4], ego[:4])
+    np.testing.assert_allclose(dt.predict(cfg, params, state, 4, ego[4:]), a[4:], atol=1e-5)
+
+
+def test_ego_is_ignored_without_warp_and_identity_ego_is_no_warp():
+    cfg_no, params = _setup("GRU3_no_VO")
+    cfg_vo = build("GRU3_VO", grid_shape=GRID, cell_size=0.5)
+    obs = _obs(jax.random.key(6), (), t=4)
+    ego = jax.random.normal(jax.random.key(7), (4, 3))
+    a, _ = dt.run(cfg_no, params, obs, ego)
+    b, _ = dt.run(cfg_no, params, obs, None)
+    c, _ = dt.run(cfg_vo, params, obs, jnp.zeros((4, 3)))
+    d, _ = dt.run(cfg_vo, params, obs, ego)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_allclose(a, c, atol=1e-6)
+    assert float(jnp.abs(a - d).max()) > 1e-3  # the warp really acts on the state
+
+
+def test_sequence_loss_is_finite_and_differentiable():
+    cfg, params = _setup("GRU3_VO")
+    obs = _obs(jax.random.key(8), (2,), t=6)
+    batch = {"visibility": obs[..., 0], "occupancy": obs[..., 1], "shown": jnp.arange(6) < 3,
+             "ego": jnp.zeros((2, 6, 3))}
+    loss, grads = jax.value_and_grad(lambda p: dt.sequence_loss(cfg, p, batch)[0])(params)
+    assert np.isfinite(float(loss)) and 0.1 < float(loss) < 5.0
+    norms = [float(jnp.abs(g).sum()) for g in jax.tree_util.tree_leaves(grads)]
+    assert all(np.isfinite(norms)) and sum(n > 0 for n in norms) == len(norms)
+
+
+def test_step_compiles_once_for_new_values():
+    cfg, params = _setup("GRU3_VO")
+    state = dt.init_state(cfg)
+    before = dt._step_jit._cache_size()
+    for t in range(4):
+        state, _ = dt.step(cfg, params, state, _obs(jax.random.key(t), ()), jnp.array([0.1 * t, 0., 0.]))
+    assert dt._step_jit._cache_size() - before <= 1
+
+
+def test_bad_inputs_raise_clear_errors():
+    cfg, params = _setup("GRU3_VO")
+    state = dt.init_state(cfg)
+    good = _obs(jax.random.key(9), ())
+    with pytest.raises(ValueError, match=r"obs must have shape .*12, 12, 2.*got \(10, 12, 2\)"):
+        dt.step(cfg, params, state, jnp.zeros((10, 12, 2)), jnp.zeros(3))
+    with pytest.raises(ValueError, match="obs contains NaN"):
+        dt.step(cfg, params, state, good.at[0, 0, 0].set(jnp.nan), jnp.zeros(3))
+    with pytest.raises(ValueError, match="ego contains NaN or infinite"):
+        dt.step(cfg, params, state, good, jnp.array([0.0, jnp.inf, 0.0]))
+    with pytest.raises(ValueError, match=r"ego must have shape \(3,\)"):
+        dt.step(cfg, params, state, good, jnp.zeros(2))
+    with pytest.raises(ValueError, match="warps its state by the ego-motion"):
+        dt.step(cfg, params, state, good)
+    with pytest.raises(ValueError, match="state must be per-layer arrays"):
+        dt.step(cfg, params, dt.init_state(cfg, (2,)), good, jnp.zeros(3))
+    with pytest.raises(ValueError, match="unknown tracker name 'GRU9'"):
+        build("GRU9")
+    with pytest.raises(ValueError, match="n_steps must be >= 1"):
+        dt.predict(cfg, params, state, 0, jnp.zeros((0, 3)))
