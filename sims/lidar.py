@@ -198,11 +198,14 @@ def unoccluded(grid: GridConfig, centres, radii, valid, classes=None) -> Unocclu
       centres: (N, 2) sensor frame; radii: (N,); valid: (N,) bool.
       classes: optional (N,) int32 class of each circle (defaults to 0 for all).
     """
-    xy = jnp.asarray(cell_centres(grid))  # (H, W, 2)
-    d2 = jnp.sum((xy[:, :, None, :] - centres) ** 2, -1)  # (H, W, N)
+    xy = cell_centres(grid)
+    n = centres.shape[0]
+    d2 = (xy[..., :1] - centres[:, 0]) ** 2 + (xy[..., 1:] - centres[:, 1]) ** 2  # (H, W, N)
     inside = (d2 <= radii**2) & valid
-    covered = jnp.any(inside, -1)
-    object_id = jnp.where(covered, jnp.argmax(inside, -1), -1).astype(jnp.int32)
-    classes = jnp.zeros(centres.shape[:1], jnp.int32) if classes is None else classes
-    label = jnp.where(covered, jnp.asarray(classes, jnp.int32)[jnp.maximum(object_id, 0)], -1)
-    return Unoccluded(covered.astype(jnp.float32), object_id, label.astype(jnp.int32))
+    # A min-reduction over indices (not argmax + gather) is several times faster on CPU.
+    first = jnp.min(jnp.where(inside, jnp.arange(n, dtype=jnp.int32), n), -1, initial=n)
+    covered = first < n
+    object_id = jnp.where(covered, first, -1)
+    classes = jnp.zeros((n,), jnp.int32) if classes is None else jnp.asarray(classes, jnp.int32)
+    label = jnp.where(covered, jnp.append(classes, -1)[first], -1)
+    return Unoccluded(covered.astype(jnp.float32), object_id, label)
