@@ -1,0 +1,142 @@
+"""Speed of the tracker and its simulator, measured side by side in one run.
+
+    python -m experiments.benchmark_tracking            # 'quick': ~3-6 min on 2 CPU cores
+    python -m experiments.benchmark_tracking smoke      # seconds
+
+Measures, for GRU3_VO at the `quick` (8 maps, 5x5) and `paper` (16 maps, 7x7) sizes of
+experiments.moving_sensor on the 45 x 45 grid:
+  * one training step (value and gradient of the 20-frame sequence loss) of the scanned filter
+    as shipped (lax.scan + dtrack.conv custom VJP), against references measured in the same run:
+    the time loop fully unrolled with JAX's own convolution gradients (the fastest layout XLA:CPU
+    has for them), the same unrolled loop with our conv, and lax.scan with JAX's own gradients
+    (the design this package avoids);
+  * one filter step forward at batch 1 (what a robot pays per scan) and a 10-step prediction;
+  * simulator throughput (sequences / s, batches of 32).
+Ratios are against the reference from the same run, so they hold on other machines too.
+Writes results/benchmark_tracking/<preset>/metrics.json.
+"""
+from __future__ import annotations
+
+import pathlib
+import time
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+
+from dtrack import cell, conv
+from dtrack import filter as dt
+from experiments import results, tracking
+from experiments.moving_sensor import PRESETS as MS_PRESETS
+from experiments.moving_sensor import tracker_config
+from sims import moving_sensor as ms
+
+EXPERIMENT = "benchmark_tracking"
+
+
+@dataclass(frozen=True)
+class Config:
+    preset: str = "quick"
+    """Results go to <out>/benchmark_tracking/<preset>/."""
+    sizes: tuple[str, ...] = ("quick", "paper")
+    """Model sizes (presets of experiments.moving_sensor) to measure."""
+    batch_size: int = 4
+    """Sequences per training step."""
+    seq_len: int = 20
+    """Frames per training sequence."""
+    repeats: int = 3
+    """Timed repetitions per measurement (median reported), after one warm-up."""
+    skip_scan_lax: bool = False
+    """Skip the slow scan + lax-gradient variant (it can take minutes at the paper size)."""
+    out: str = "results"
+    """Root folder of the results."""
+
+
+PRESETS = {
+    "smoke": ("Seconds: tiny sizes.", Config(preset="smoke", sizes=("smoke",), batch_size=1,
+                                             seq_len=4, repeats=1)),
+    "quick": ("Default: both model sizes at batch 4.", Config()),
+}
+
+_VARIANTS = {  # name: (convolution used inside the cells, unroll)
+    "scan_custom_conv": (conv.conv2d, 1),
+    "unrolled_lax_conv": (conv.conv2d_reference, True),
+    "unrolled_custom_conv": (conv.conv2d, True),
+    "scan_lax_conv": (conv.conv2d_reference, 1),
+}
+
+
+def _batch(key, b, t, grid):
+    sim_cfg = ms.MovingSensorConfig(dataset=2, seq_len=t, grid_size=grid[0])
+    seq = ms.sample_batch(ms.dataset_keys(0, "train", b), sim_cfg, ms.MovingSensorParams())
+    return {"visibility": seq.visibility, "occupancy": seq.occupancy, "ego": seq.ego,
+            "shown": jnp.asarray(tracking.schedule(t, t // 2, t - t // 2))}
+
+
+def _train_step_times(cfg: Config, tcfg, params, batch) -> dict:
+    out = {}
+    for name, (conv_fn, unroll) in _VARIANTS.items():
+        if name == "scan_lax_conv" and cfg.skip_scan_lax:
+            continue
+        cell.conv2d = conv_fn  # the cells look the convolution up at trace time
+        try:
+            grad = jax.jit(jax.value_and_grad(
+                lambda p, u=unroll: dt.sequence_loss(tcfg, p, batch, u)[0]))
+            out[name] = tracking.timed(grad, params, repeats=cfg.repeats)
+        finally:
+            cell.conv2d = conv.conv2d
+    return out
+
+
+def _forward_times(cfg: Config, tcfg, params) -> dict:
+    obs = jnp.zeros((*tcfg.grid_shape, 2))
+    state = dt.init_state(tcfg)
+    ego = jnp.array([0.5, 0.0, 0.1])
+    step = jax.jit(lambda p, s, o, e: dt._step(tcfg, p, s, o, e))
+    pred = jax.jit(lambda p, s, e: dt._run(tcfg, p, s, jnp.zeros((10, *obs.shape)), e))
+    return {"filter_step_ms": 1e3 * tracking.timed(step, params, state, obs, ego,
+                                                   repeats=10 * cfg.repeats),
+            "predict_10_steps_ms": 1e3 * tracking.timed(pred, params, state,
+                                                        jnp.tile(ego, (10, 1)),
+                                                        repeats=cfg.repeats)}
+
+
+def _simulator_rate(cfg: Config) -> float:
+    sim_cfg = ms.MovingSensorConfig(dataset=2, seq_len=cfg.seq_len)
+    keys = ms.dataset_keys(1, "train", 32)
+    dt_s = tracking.timed(lambda k: ms.sample_batch(k, sim_cfg, ms.MovingSensorParams()).occupancy,
+                          keys, repeats=cfg.repeats)
+    return 32 / dt_s
+
+
+def main(cfg: Config) -> dict:
+    t0 = time.perf_counter()
+    tables = {}
+    for size in cfg.sizes:
+        ms_cfg = MS_PRESETS[size][1]
+        tcfg = tracker_config(ms_cfg, "GRU3_VO")
+        params = dt.init_params(jax.random.key(0), tcfg)
+        batch = _batch(jax.random.key(1), cfg.batch_size, cfg.seq_len, tcfg.grid_shape)
+        steps = _train_step_times(cfg, tcfg, params, batch)
+        ref = steps["unrolled_lax_conv"]
+        row = {f"train_step_s/{k}": v for k, v in steps.items()}
+        row.update({f"ratio_to_unrolled_lax/{k}": v / ref for k, v in steps.items()})
+        row["train_s_per_sequence"] = steps["scan_custom_conv"] / cfg.batch_size
+        row.update(_forward_times(cfg, tcfg, params))
+        row.update({"features": ms_cfg.features, "kernel": ms_cfg.kernel,
+                    "batch_size": cfg.batch_size, "seq_len": cfg.seq_len})
+        tables[f"GRU3_VO_{size}"] = row
+        print(size, {k: round(v, 4) for k, v in row.items()}, flush=True)
+    tables["simulator"] = {"sequences_per_s": _simulator_rate(cfg)}
+    print("simulator", tables["simulator"])
+    out = pathlib.Path(cfg.out) / EXPERIMENT / cfg.preset
+    path = results.write_metrics(out, experiment=EXPERIMENT, preset=cfg.preset, seeds=[0, 1],
+                                 runtime_s=time.perf_counter() - t0, tables=tables, config=cfg,
+                                 extra={"device": str(jax.devices()[0]),
+                                        "cpu_count": __import__("os").cpu_count()})
+    print(f"metrics: {path}")
+    return tables
+
+
+if __name__ == "__main__":
+    main(results.preset_cli(PRESETS, "quick", __doc__))

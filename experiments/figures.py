@@ -1,0 +1,107 @@
+"""The thesis's figure types, shared by the tracking experiments: F1-versus-time curves with
++-1 std bands and the blanked span shaded (Fig 4.8, 5.12, 5.15, 6.15), and qualitative sequences
+coloured TP / FP / FN (Fig 5.13, 5.16, 6.10)."""
+from __future__ import annotations
+
+import pathlib
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.colors import ListedColormap  # noqa: E402
+
+# Codes of dtrack.metrics.tp_fp_fn_image: 0 TN, 1 TP, 2 FP, 3 FN, 4 not visible.
+OUTCOME_COLOURS = ["#ffffff", "#2ca02c", "#d62728", "#1f77b4", "#d9d9d9"]
+OUTCOME_LABELS = ["free (TN)", "TP", "FP", "FN", "not visible"]
+_OUTCOME_CMAP = ListedColormap(OUTCOME_COLOURS)
+
+
+def _shade_blanked(ax, blanked: np.ndarray) -> None:
+    blanked = np.asarray(blanked, bool)
+    t = np.arange(1, len(blanked) + 1)
+    start = None
+    for i, b in enumerate(list(blanked) + [False]):
+        if b and start is None:
+            start = i
+        if not b and start is not None:
+            ax.axvspan(t[start] - 0.5, t[i - 1] + 0.5, color="0.9", zorder=0)
+            start = None
+
+
+def plot_f1_curves(path: pathlib.Path, curves: dict[str, dict], title: str,
+                   ylabel: str = "F1 (visible cells)") -> None:
+    """curves: label -> {'f1_mean', 'f1_std', 'blanked'} (the metrics.json entry)."""
+    fig, ax = plt.subplots(figsize=(6, 4))
+    blanked = None
+    for label, c in curves.items():
+        m, s = np.asarray(c["f1_mean"], float), np.asarray(c["f1_std"], float)
+        s = np.nan_to_num(s)
+        t = np.arange(1, len(m) + 1)
+        (line,) = ax.plot(t, m, marker="o", ms=3, label=label)
+        ax.fill_between(t, np.clip(m - s, 0, 1), np.clip(m + s, 0, 1), color=line.get_color(),
+                        alpha=0.2)
+        blanked = c["blanked"]
+    if blanked is not None:
+        _shade_blanked(ax, blanked)
+        ax.text(0.99, 0.02, "grey: input blanked", transform=ax.transAxes, ha="right",
+                fontsize=8, color="0.4")
+    ax.set_xlabel("time step")
+    ax.set_ylabel(ylabel)
+    ax.set_ylim(0, 1.02)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _input_image(vis: np.ndarray, occ: np.ndarray) -> np.ndarray:
+    img = np.full(vis.shape, 0.75)  # unobserved: grey
+    img[vis > 0.5] = 1.0  # free
+    img[occ > 0.5] = 0.0  # laser return
+    return img
+
+
+def plot_sequence(path: pathlib.Path, *, visibility: np.ndarray, occupancy: np.ndarray,
+                  shown: np.ndarray, outcomes: dict[str, np.ndarray], ego: np.ndarray,
+                  title: str, every: int = 2) -> None:
+    """Rows: the input, then one row of TP/FP/FN maps per model; columns: time steps.
+
+    visibility/occupancy: (T, H, W) of the sequence (the input row shows 'no input' where
+    blanked); outcomes: model -> (T, H, W) codes of `dtrack.metrics.tp_fp_fn_image`;
+    ego: (T, 3) motion of each step, written above its column (cells, degrees).
+    """
+    steps = list(range(0, len(shown), every))
+    rows = 1 + len(outcomes)
+    fig, axes = plt.subplots(rows, len(steps), figsize=(1.6 * len(steps), 1.7 * rows + 0.6),
+                             squeeze=False)
+    for c, t in enumerate(steps):
+        ax = axes[0, c]
+        if shown[t]:
+            ax.imshow(_input_image(visibility[t], occupancy[t]), cmap="gray", vmin=0, vmax=1)
+        else:
+            ax.imshow(np.full(visibility[t].shape, 0.5), cmap="gray", vmin=0, vmax=1)
+            ax.text(0.5, 0.5, "no input", transform=ax.transAxes, ha="center", va="center",
+                    color="w", fontsize=8)
+        ax.set_title(f"t={t + 1}\ndx={ego[t, 0]:+.2f} d\u03b8={np.degrees(ego[t, 2]):+.0f}\u00b0",
+                     fontsize=7)
+        for r, (name, codes) in enumerate(outcomes.items(), start=1):
+            axes[r, c].imshow(codes[t], cmap=_OUTCOME_CMAP, vmin=-0.5, vmax=4.5,
+                              interpolation="nearest")
+            if c == 0:
+                axes[r, c].set_ylabel(name, fontsize=8)
+        for r in range(rows):
+            h, w = visibility[t].shape
+            axes[r, c].plot([(w - 1) / 2], [(h - 1) / 2], marker="^", color="orange", ms=4)
+            axes[r, c].set_xticks([])
+            axes[r, c].set_yticks([])
+    axes[0, 0].set_ylabel("input", fontsize=8)
+    handles = [plt.Rectangle((0, 0), 1, 1, color=col, ec="k", lw=0.3) for col in OUTCOME_COLOURS]
+    fig.legend(handles, OUTCOME_LABELS, loc="lower center", ncol=5, fontsize=7, frameon=False)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout(rect=(0, 0.05, 1, 0.95))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

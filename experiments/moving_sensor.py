@@ -1,0 +1,224 @@
+"""Chapter 5 synthetic experiments: tracking from a moving sensor with and without the ego-motion
+warp of the hidden state (GRU3_VO vs GRU3_no_VO) on Dataset 1 (static objects) and Dataset 2
+(static and dynamic objects). Reproduces Fig 5.12 / 5.15 (right: F1 mean +-1 std per time step,
+inputs blanked after step 10) and Fig 5.13 / 5.16 (qualitative TP/FP/FN sequences).
+
+    python -m experiments.moving_sensor            # 'quick' preset (~15-25 min on 2 CPU cores)
+    python -m experiments.moving_sensor smoke      # seconds; used by the tests
+    python -m experiments.moving_sensor paper      # thesis scale (GPU advised)
+    python -m experiments.moving_sensor quick --steps 800 --runs 2   # override any field
+
+Writes results/moving_sensor/<preset>/metrics.json (SPEC section 7; curves
+`dataset{1,2}/GRU3_{VO,no_VO}`) and the figures beside it. Training is resumable: rerunning the
+same command continues from the orbax checkpoints under `checkpoints/moving_sensor/<preset>/`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import time
+from dataclasses import dataclass
+
+import jax
+import numpy as np
+
+from dtrack import filter as dt
+from dtrack import metrics, train
+from dtrack.configs import with_features
+from experiments import figures, results, tracking
+from sims import moving_sensor as ms
+
+EXPERIMENT = "moving_sensor"
+
+
+@dataclass(frozen=True)
+class Config:
+    preset: str = "quick"
+    """Name of the preset; results go to <out>/moving_sensor/<preset>/."""
+    datasets: tuple[int, ...] = (1, 2)
+    """Synthetic datasets of thesis 5.3.1: 1 = static objects, 2 = static and dynamic."""
+    models: tuple[str, ...] = ("GRU3_VO", "GRU3_no_VO")
+    """Named trackers (dtrack.configs); thesis: GRU3 with / without the ego-motion warp."""
+    runs: int = 1
+    """Independent initialisations per model (thesis: 5); the run with the best validation loss
+    is evaluated, all runs are listed in the tables."""
+    data_seed: int = 0
+    """Seed of the simulated datasets (train/val/test keys never overlap)."""
+    init_seed: int = 0
+    """Run r initialises with key(init_seed + r) and shuffles with seed init_seed + r."""
+    n_train: int = 800
+    """Training sequences (thesis: 800)."""
+    n_val: int = 100
+    """Validation sequences for early stopping, drawn from further training keys."""
+    n_test: int = 200
+    """Test sequences (thesis: 200)."""
+    seq_len: int = 20
+    """Frames per sequence (thesis: 20)."""
+    shown: int = 10
+    """Frames shown before the input is blanked (thesis: 10)."""
+    features: int = 16
+    """Feature maps per GRU layer (thesis: 16)."""
+    kernel: int = 7
+    """Kernel size of the GRU convolutions (thesis GRU3: 7)."""
+    steps: int = 20000
+    """Maximum optimiser steps per run."""
+    batch_size: int = 1
+    """Sequences per step (thesis: 1)."""
+    optimizer: str = "adagrad"
+    """'adagrad' (thesis), 'adam' or 'sgd'."""
+    learning_rate: float = 0.01
+    """Learning rate (thesis: Adagrad 0.01)."""
+    grad_clip: float | None = None
+    """Optional global-norm gradient clip."""
+    eval_every: int = 500
+    """Steps between validation passes."""
+    patience: int = 10
+    """Validation passes without improvement before early stopping."""
+    ckpt_every: int = 500
+    """Steps between orbax checkpoints."""
+    n_examples: int = 2
+    """Qualitative test sequences drawn per dataset."""
+    out: str = "results"
+    """Root folder of the results."""
+    ckpt_root: str = "checkpoints"
+    """Root folder of the training checkpoints (resume by rerunning the same command)."""
+    progress: bool = True
+    """Show a progress bar with loss and ETA."""
+
+    def __post_init__(self):
+        for name in ("runs", "n_train", "n_test", "seq_len", "features", "steps", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got "
+                                 f"{getattr(self, name)}")
+        if not 1 <= self.shown < self.seq_len:
+            raise ValueError(f"--shown must be in [1, seq_len - 1] = [1, {self.seq_len - 1}], "
+                             f"got {self.shown}")
+        if self.kernel % 2 == 0:
+            raise ValueError(f"--kernel must be odd, got {self.kernel}")
+        if set(self.datasets) - {1, 2} or not self.datasets:
+            raise ValueError(f"--datasets must be a non-empty subset of (1, 2), got {self.datasets}")
+        unknown = set(self.models) - set(dt.NAMES)
+        if unknown:
+            raise ValueError(f"--models has unknown names {sorted(unknown)}; known: {dt.NAMES}")
+
+    @property
+    def out_dir(self) -> pathlib.Path:
+        return pathlib.Path(self.out) / EXPERIMENT / self.preset
+
+    @property
+    def shown_mask(self) -> np.ndarray:
+        return tracking.schedule(self.seq_len, self.shown, self.seq_len - self.shown)
+
+    def train_config(self, run: int) -> train.TrainConfig:
+        return train.TrainConfig(steps=self.steps, batch_size=self.batch_size,
+                                 optimizer=self.optimizer, learning_rate=self.learning_rate,
+                                 grad_clip=self.grad_clip, eval_every=self.eval_every,
+                                 patience=self.patience, ckpt_every=self.ckpt_every,
+                                 log_every=min(50, self.eval_every), seed=self.init_seed + run)
+
+
+PRESETS = {
+    "smoke": ("Seconds: tiny data and model, checks the whole pipeline.",
+              Config(preset="smoke", n_train=8, n_val=4, n_test=6, seq_len=8, shown=4,
+                     features=4, kernel=3, steps=6, batch_size=2, eval_every=3, ckpt_every=3,
+                     n_examples=1, progress=False)),
+    "quick": ("Default, minutes on 2 CPU cores: GRU3 with 8 maps and 5x5 kernels, Adam.",
+              Config(preset="quick", n_train=400, n_val=40, n_test=100, features=8, kernel=5,
+                     steps=1500, batch_size=4, optimizer="adam", learning_rate=3e-3,
+                     grad_clip=1.0, eval_every=150, patience=4, ckpt_every=150)),
+    "paper": ("Thesis scale: 800/200 sequences, GRU3 16 maps 7x7, Adagrad 0.01, batch 1, "
+              "five runs per model.",
+              Config(preset="paper", runs=5)),
+}
+
+
+def tracker_config(cfg: Config, name: str) -> dt.TrackerConfig:
+    base = dt.build(name, grid_shape=(45, 45), cell_size=1.0)
+    return with_features(base, cfg.features, cfg.kernel)
+
+
+def make_datasets(cfg: Config, dataset: int) -> dict[str, dict]:
+    sim_cfg = ms.MovingSensorConfig(dataset=dataset, seq_len=cfg.seq_len)
+    params = ms.MovingSensorParams()
+    sample = lambda keys: ms.sample_batch(keys, sim_cfg, params)
+    train_keys = ms.dataset_keys(cfg.data_seed, "train", cfg.n_train + cfg.n_val)
+    return {"train": tracking.materialise(sample, train_keys[:cfg.n_train]),
+            "val": tracking.materialise(sample, train_keys[cfg.n_train:]),
+            "test": tracking.materialise(sample, ms.dataset_keys(cfg.data_seed, "test",
+                                                                 cfg.n_test))}
+
+
+def train_and_select(cfg: Config, tcfg: dt.TrackerConfig, data: dict, tag: str):
+    """Train `cfg.runs` initialisations; return the params of the best validation loss and a
+    summary of every run."""
+    best, summaries = None, []
+    for run in range(cfg.runs):
+        ckpt = pathlib.Path(cfg.ckpt_root) / EXPERIMENT / cfg.preset / f"{tag}_run{run}"
+        fit = tracking.train_tracker(tcfg, jax.random.key(cfg.init_seed + run), data["train"],
+                                     data["val"], cfg.shown_mask, cfg.train_config(run),
+                                     ckpt.resolve(), progress=cfg.progress)
+        summaries.append({"run": run, "best_val_loss": fit.best_val, "best_step": fit.best_step,
+                          "steps_run": fit.steps_run, "stopped_early": fit.stopped_early,
+                          "train_wall_s": fit.wall_time})
+        if best is None or (fit.best_val or np.inf) < (best.best_val or np.inf):
+            best = fit
+    return best.params, summaries
+
+
+def evaluate(cfg: Config, tcfg: dt.TrackerConfig, params: dict, test: dict):
+    prob = tracking.predict_logits(tcfg, params, test, cfg.shown_mask)
+    f1 = tracking.f1_per_frame(prob, test)
+    return prob, f1
+
+
+def main(cfg: Config) -> dict:
+    t0 = time.perf_counter()
+    out = cfg.out_dir
+    out.mkdir(parents=True, exist_ok=True)
+    blanked = ~cfg.shown_mask
+    curves, tables, runs_table = {}, {"blanked_mean_f1": {}, "shown_mean_f1": {}}, {}
+    for dataset in cfg.datasets:
+        data = make_datasets(cfg, dataset)
+        name = f"dataset{dataset}"
+        probs = {}
+        for model in cfg.models:
+            tcfg = tracker_config(cfg, model)
+            params, runs = train_and_select(cfg, tcfg, data, f"{name}_{model}")
+            prob, f1 = evaluate(cfg, tcfg, params, data["test"])
+            probs[model] = prob
+            mean, std = metrics.f1_curve(f1)
+            curves[f"{name}/{model}"] = results.curve(mean, std, blanked)
+            tables["blanked_mean_f1"].setdefault(name, {})[model] = float(f1[:, blanked].mean())
+            tables["shown_mean_f1"].setdefault(name, {})[model] = float(f1[:, ~blanked].mean())
+            runs_table[f"{name}/{model}"] = {"params": dt.count_params(params), "runs": runs}
+        figures.plot_f1_curves(out / f"f1_{name}.png",
+                               {m: curves[f"{name}/{m}"] for m in cfg.models},
+                               f"{name}: F1 on test sequences (mean \u00b11 std, "
+                               f"{cfg.n_test} seq.)")
+        _plot_examples(cfg, data["test"], probs, name, out)
+    runtime = time.perf_counter() - t0
+    seeds = [cfg.data_seed, *range(cfg.init_seed, cfg.init_seed + cfg.runs)]
+    path = results.write_metrics(out, experiment=EXPERIMENT, preset=cfg.preset, seeds=seeds,
+                                 runtime_s=runtime, curves=curves, tables=tables, config=cfg,
+                                 extra={"training": runs_table,
+                                        "f1_convention": "per frame, visible cells, vs observed "
+                                        "occupancy; frames without occupied cells score 0"})
+    print(json.dumps(tables, indent=1))
+    print(f"metrics: {path}\nfigures: {sorted(str(p) for p in out.glob('*.png'))}")
+    return json.loads(path.read_text())
+
+
+def _plot_examples(cfg: Config, test: dict, probs: dict, name: str, out: pathlib.Path) -> None:
+    for k in range(min(cfg.n_examples, len(test["ego"]))):
+        vis = test["visibility"][k].astype(np.float32)
+        occ = test["occupancy"][k].astype(np.float32)
+        outcomes = {m: np.asarray(metrics.tp_fp_fn_image(p[k], occ, vis))
+                    for m, p in probs.items()}
+        figures.plot_sequence(out / f"sequence_{name}_{k}.png", visibility=vis, occupancy=occ,
+                              shown=cfg.shown_mask, outcomes=outcomes, ego=test["ego"][k],
+                              title=f"{name}, test sequence {k}: input, then TP/FP/FN per model")
+
+
+if __name__ == "__main__":
+    main(results.preset_cli(PRESETS, "quick", __doc__))

@@ -1,0 +1,88 @@
+"""Writing results in the one format every experiment shares (SPEC section 7) and the preset CLI.
+
+`results/<experiment>/<preset>/metrics.json` holds the command that produced it, the seeds, the
+run time and package version, F1 `curves` and scalar `tables`; figures sit beside it.
+"""
+from __future__ import annotations
+
+import dataclasses
+import importlib.metadata
+import json
+import math
+import pathlib
+import shlex
+import sys
+from typing import Any, Mapping, TypeVar
+
+import numpy as np
+import tyro
+
+T = TypeVar("T")
+
+
+def package_version() -> str:
+    try:
+        return importlib.metadata.version("predictive-sensing")
+    except importlib.metadata.PackageNotFoundError:
+        return "0.0.0+unknown"
+
+
+def command_line() -> str:
+    """The exact command that is running, as a user would retype it."""
+    prog = sys.argv[0]
+    module = pathlib.Path(prog).stem
+    if module not in ("", "-c", "pytest") and pathlib.Path(prog).parent.name == "experiments":
+        prog = f"python -m experiments.{module}"
+    return " ".join([prog, *map(shlex.quote, sys.argv[1:])])
+
+
+def _clean(x: Any) -> Any:
+    """JSON-safe values: numpy to Python, NaN/inf to None (JSON has no NaN)."""
+    if isinstance(x, Mapping):
+        return {str(k): _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _clean(x.tolist())
+    if isinstance(x, (np.generic,)):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def curve(f1_mean, f1_std, blanked) -> dict:
+    """One entry of `curves`: per-time-step F1 mean, std and blanked flags."""
+    return {"f1_mean": [float(v) for v in np.asarray(f1_mean)],
+            "f1_std": [float(v) for v in np.asarray(f1_std)],
+            "blanked": [bool(v) for v in np.asarray(blanked)]}
+
+
+def write_metrics(out_dir: pathlib.Path, *, experiment: str, preset: str, seeds, runtime_s: float,
+                  curves: dict | None = None, tables: dict | None = None, config=None,
+                  extra: dict | None = None, command: str | None = None) -> pathlib.Path:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    record = {"experiment": experiment, "preset": preset,
+              "command": command or command_line(), "seeds": list(seeds),
+              "runtime_s": round(float(runtime_s), 1), "package_version": package_version(),
+              "curves": curves or {}, "tables": tables or {}}
+    if config is not None:
+        record["config"] = dataclasses.asdict(config)
+    if extra:
+        record.update(extra)
+    path = out_dir / "metrics.json"
+    path.write_text(json.dumps(_clean(record), indent=1) + "\n")
+    return path
+
+
+def preset_cli(presets: Mapping[str, tuple[str, T]], default: str, description: str,
+               args: list[str] | None = None) -> T:
+    """`python -m experiments.x [PRESET] [--field value ...]`; PRESET defaults to `default`.
+
+    Every field of the preset's config can be overridden on the command line; `--help` lists them
+    with their docstrings and units.
+    """
+    argv = list(sys.argv[1:] if args is None else args)
+    if not argv or argv[0].startswith("-") and argv[0] not in ("-h", "--help"):
+        argv = [default, *argv]
+    return tyro.extras.overridable_config_cli(dict(presets), description=description, args=argv)

@@ -1,0 +1,96 @@
+"""Glue shared by the tracking experiments: datasets held as compact host arrays, training a
+`dtrack` filter with `dtrack.train.fit`, and scoring it per time step with `dtrack.metrics`.
+
+A dataset is a dict of numpy arrays with a leading sequence axis: `visibility`, `occupancy`
+(N, T, H, W) uint8, `ego` (N, T, 3) float32, plus optional label maps. Batches are cast to float32
+on the fly, so 800 sequences of 20 x 45 x 45 take ~65 MB.
+"""
+from __future__ import annotations
+
+import pathlib
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dtrack import filter as dt
+from dtrack import metrics, train
+
+UINT8_FIELDS = ("visibility", "occupancy", "unoccluded", "dynamic")
+
+
+def materialise(sample: Callable[[jax.Array], object], keys: jax.Array,
+                chunk: int = 64) -> dict[str, np.ndarray]:
+    """Run a vmapped simulator `sample(keys) -> Sequence` over `keys` (N, 2) in chunks and keep
+    the grids as uint8 host arrays."""
+    parts: dict[str, list] = {}
+    for start in range(0, keys.shape[0], chunk):
+        seq = sample(keys[start:start + chunk])
+        for name in (*UINT8_FIELDS, "ego", "poses"):
+            if hasattr(seq, name):
+                value = np.asarray(getattr(seq, name))
+                value = value.astype(np.uint8) if name in UINT8_FIELDS else value
+                parts.setdefault(name, []).append(value)
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def batch_of(data: dict[str, np.ndarray], idx: np.ndarray, shown: np.ndarray) -> dict:
+    return {"visibility": data["visibility"][idx].astype(np.float32),
+            "occupancy": data["occupancy"][idx].astype(np.float32),
+            "ego": data["ego"][idx].astype(np.float32), "shown": shown}
+
+
+def schedule(seq_len: int, shown: int, blanked: int) -> np.ndarray:
+    """Repeating show/blank schedule (thesis: 10 shown / 10 blanked); True where shown."""
+    period = np.arange(seq_len) % (shown + blanked)
+    return period < shown
+
+
+def train_tracker(cfg: dt.TrackerConfig, init_key: jax.Array, train_data: dict, val_data: dict,
+                  shown: np.ndarray, train_cfg: train.TrainConfig,
+                  ckpt_dir: pathlib.Path | None, progress: bool = True) -> train.FitResult:
+    """Self-supervised training of `cfg` (loss on visible cells, blanked inputs), resumable."""
+    params = dt.init_params(init_key, cfg)
+
+    def loss_fn(p, batch, key):
+        del key
+        loss, _ = dt.sequence_loss(cfg, p, batch)
+        return loss, {}
+
+    def make_batch(split, idx):
+        return batch_of(train_data if split == "train" else val_data, idx, shown)
+
+    return train.fit(params, loss_fn, make_batch, len(train_data["ego"]), len(val_data["ego"]),
+                     train_cfg, ckpt_dir=ckpt_dir, progress=progress)
+
+
+def predict_logits(cfg: dt.TrackerConfig, params: dict, data: dict, shown: np.ndarray,
+                   batch_size: int = 16) -> np.ndarray:
+    """Occupancy probabilities (N, T, H, W) of the filter on every sequence of `data`."""
+    fn = jax.jit(lambda p, b: jax.nn.sigmoid(dt.sequence_loss(cfg, p, b)[1]["logits"]))
+    out = []
+    for start in range(0, len(data["ego"]), batch_size):
+        idx = np.arange(start, min(start + batch_size, len(data["ego"])))
+        out.append(np.asarray(fn(params, batch_of(data, idx, shown))))
+    return np.concatenate(out)
+
+
+def f1_per_frame(prob: np.ndarray, data: dict) -> np.ndarray:
+    """Per-frame F1 (N, T) against the observed occupancy on visible cells (thesis metric; a
+    frame with no occupied cell scores 0)."""
+    scores = metrics.frame_scores(jnp.asarray(prob), data["occupancy"].astype(np.float32),
+                                  data["visibility"].astype(np.float32))
+    return np.asarray(scores.f1)
+
+
+def timed(fn: Callable, *args, repeats: int = 5) -> float:
+    """Median wall time (s) of a jitted call after one warm-up call."""
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))

@@ -1,0 +1,62 @@
+"""End-to-end smoke runs of the experiment CLIs: the results format of SPEC section 7."""
+import json
+
+import numpy as np
+import pytest
+
+from experiments import moving_sensor, results
+
+
+def test_moving_sensor_smoke_writes_spec_results(tmp_path):
+    _, cfg = moving_sensor.PRESETS["smoke"]
+    cfg = cfg.__class__(**{**cfg.__dict__, "out": str(tmp_path / "r"),
+                           "ckpt_root": str(tmp_path / "c")})
+    record = moving_sensor.main(cfg)
+    on_disk = json.loads((tmp_path / "r/moving_sensor/smoke/metrics.json").read_text())
+    assert on_disk == record
+    for key in ("experiment", "preset", "command", "seeds", "runtime_s", "package_version",
+                "curves", "tables"):
+        assert key in record
+    assert record["experiment"] == "moving_sensor" and record["preset"] == "smoke"
+    names = {f"dataset{d}/{m}" for d in (1, 2) for m in ("GRU3_VO", "GRU3_no_VO")}
+    assert set(record["curves"]) == names
+    for c in record["curves"].values():
+        assert len(c["f1_mean"]) == len(c["f1_std"]) == len(c["blanked"]) == cfg.seq_len
+        assert c["blanked"] == [t >= cfg.shown for t in range(cfg.seq_len)]
+        assert all(0.0 <= v <= 1.0 for v in c["f1_mean"])
+    for name, c in record["curves"].items():
+        dataset, model = name.split("/")
+        mean_blanked = np.mean([v for v, b in zip(c["f1_mean"], c["blanked"]) if b])
+        table = record["tables"]["blanked_mean_f1"][dataset][model]
+        assert table == pytest.approx(mean_blanked, abs=1e-6)
+    pngs = sorted(p.name for p in (tmp_path / "r/moving_sensor/smoke").glob("*.png"))
+    assert pngs == ["f1_dataset1.png", "f1_dataset2.png", "sequence_dataset1_0.png",
+                    "sequence_dataset2_0.png"]
+
+
+def test_blanked_table_is_mean_of_blanked_curve(tmp_path):
+    path = results.write_metrics(tmp_path, experiment="x", preset="p", seeds=[0], runtime_s=1.0,
+                                 curves={"a/b": results.curve([0.5, np.nan], [0.1, 0.2],
+                                                              [False, True])})
+    rec = json.loads(path.read_text())
+    assert rec["curves"]["a/b"]["f1_mean"] == [0.5, None]  # NaN is not valid JSON
+
+
+@pytest.mark.parametrize("args,match", [
+    (["smoke", "--steps", "0"], "--steps must be >= 1, got 0"),
+    (["smoke", "--shown", "30"], r"--shown must be in \[1, seq_len - 1\]"),
+    (["smoke", "--kernel", "4"], "--kernel must be odd, got 4"),
+    (["smoke", "--models", "GRU3_VO", "NOPE"], "--models has unknown names"),
+])
+def test_cli_rejects_bad_values(args, match, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        results.preset_cli(moving_sensor.PRESETS, "quick", "doc", args=args)
+    assert exit_info.value.code == 2
+    import re
+    err = " ".join(capsys.readouterr().err.replace("│", " ").split())
+    assert re.search(match, err), err
+
+
+def test_cli_default_preset_is_quick():
+    cfg = results.preset_cli(moving_sensor.PRESETS, "quick", "doc", args=["--steps", "7"])
+    assert cfg.preset == "quick" and cfg.steps == 7 and cfg.features == 8
