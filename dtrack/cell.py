@@ -99,7 +99,8 @@ def init_cell(key: jax.Array, cfg: TrackerConfig) -> Params:
         in_features = spec.features
     params["layers"] = layers
     params["decoder"] = {"w": _kernel(keys[-1], cfg.decoder_kernel, cfg.decoder_features, 1),
-                         "b": _bias(None, 1)}
+                         "b": _bias(None, 1, math.log(cfg.prior_occupancy
+                                                      / (1.0 - cfg.prior_occupancy)))}
     return params
 
 

@@ -41,6 +41,10 @@ class TrackerConfig:
     ego_warp: warp the hidden state by the ego-motion before every update (GRU3_VO, chapter 5).
     cell_size: metres per cell, converts ego-motion translations to cells.
     input_channels: 2 = (visibility, occupancy).
+    prior_occupancy: the decoder bias starts at logit(prior_occupancy), the fraction of visible
+      cells that are occupied in typical scenes (~2% in the synthetic datasets), so that training
+      starts from the base rate instead of first spending hundreds of steps learning it (the
+      "prior" initialisation of Lin et al. 2017). The thesis does not say how it initialised.
     """
 
     name: str
@@ -54,6 +58,7 @@ class TrackerConfig:
     ego_warp: bool = False
     cell_size: float = 0.2
     input_channels: int = 2
+    prior_occupancy: float = 0.02
 
     def __post_init__(self):
         if self.decode not in ("last", "all"):
