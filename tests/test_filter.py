@@ -89,10 +89,11 @@ def test_ego_is_ignored_without_warp_and_identity_ego_is_no_warp():
     a, _ = dt.run(cfg_no, params, obs, ego)
     b, _ = dt.run(cfg_no, params, obs, None)
     c, _ = dt.run(cfg_vo, params, obs, jnp.zeros((4, 3)))
-    d, _ = dt.run(cfg_vo, params, obs, ego)
+    d, _ = dt.run_logits(cfg_vo, params, obs, ego)
     np.testing.assert_array_equal(a, b)
     np.testing.assert_allclose(a, c, atol=1e-6)
-    assert float(jnp.abs(a - d).max()) > 1e-3  # the warp really acts on the state
+    a_logits, _ = dt.run_logits(cfg_no, params, obs, ego)
+    assert float(jnp.abs(a_logits - d).max()) > 1e-2  # the warp really acts on the state
 
 
 def test_sequence_loss_is_finite_and_differentiable():
