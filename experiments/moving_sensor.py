@@ -125,8 +125,8 @@ PRESETS = {
                      n_examples=1, progress=False)),
     "quick": ("Default, minutes on 2 CPU cores: GRU3 with 8 maps and 5x5 kernels, Adam.",
               Config(preset="quick", n_train=400, n_val=40, n_test=100, features=8, kernel=5,
-                     steps=1500, batch_size=4, optimizer="adam", learning_rate=3e-3,
-                     grad_clip=1.0, eval_every=150, patience=4, ckpt_every=150)),
+                     steps=700, batch_size=4, optimizer="adam", learning_rate=3e-3,
+                     grad_clip=1.0, eval_every=100, patience=4, ckpt_every=100)),
     "paper": ("Thesis scale: 800/200 sequences, GRU3 16 maps 7x7, Adagrad 0.01, batch 1, "
               "five runs per model.",
               Config(preset="paper", runs=5)),
