@@ -12,8 +12,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.colors import ListedColormap  # noqa: E402
 
-# Codes of dtrack.metrics.tp_fp_fn_image: 0 TN, 1 TP, 2 FP, 3 FN, 4 not visible.
-OUTCOME_COLOURS = ["#ffffff", "#2ca02c", "#d62728", "#1f77b4", "#d9d9d9"]
+# Codes of dtrack.metrics.tp_fp_fn_image: 0 TN, 1 TP, 2 FP, 3 FN, 4 not visible; the thesis's
+# colours (Fig 5.13): TP green, FP blue, FN red.
+OUTCOME_COLOURS = ["#ffffff", "#2ca02c", "#1f77b4", "#d62728", "#d9d9d9"]
 OUTCOME_LABELS = ["free (TN)", "TP", "FP", "FN", "not visible"]
 _OUTCOME_CMAP = ListedColormap(OUTCOME_COLOURS)
 
