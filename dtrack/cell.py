@@ -14,6 +14,8 @@ import jax.numpy as jnp
 
 from dtrack.configs import LayerSpec, TrackerConfig
 from dtrack.conv import conv2d
+from dtrack.dynconv import dynamic_conv
+from dtrack.layout_net import init_layout_net, layout_context
 
 Params = dict
 
@@ -31,7 +33,7 @@ def _bias(shape_hw: tuple[int, int] | None, c: int, value: float = 0.0) -> jax.A
 
 
 def init_layer(key: jax.Array, spec: LayerSpec, in_features: int,
-               bias_hw: tuple[int, int] | None = None) -> Params:
+               bias_hw: tuple[int, int] | None = None, dynamic_kernels: bool = False) -> Params:
     """Parameters of one recurrent layer reading `in_features` input maps.
 
     bias_hw: (H, W) for per-pixel static biases (thesis 4.2.2), None for one bias per map.
@@ -39,17 +41,23 @@ def init_layer(key: jax.Array, spec: LayerSpec, in_features: int,
     candidate state; biases `b_gates` ((H, W,) 2C) and `b_cand` ((H, W,) C). The forget bias starts
     at +1 so that a fresh filter leans towards remembering.
     RNN: `w` (k, k, in + C, C), `b` ((H, W,) C).
+    dynamic_kernels: the candidate update takes its spatial kernels from the layout (chapter 6)
+    and keeps only a channel mix `w_mix` (1, 1, in + C, C), no `w_cand` and no `b_cand`.
     """
     c, k = spec.features, spec.kernel
     k1, k2 = jax.random.split(key)
     if spec.kind == "rnn":
         return {"w": _kernel(k1, k, in_features + c, c), "b": _bias(bias_hw, c)}
     b_gates = jnp.concatenate([_bias(bias_hw, c, 1.0), _bias(bias_hw, c, 0.0)], axis=-1)
+    if dynamic_kernels:
+        return {"w_gates": _kernel(k1, k, in_features + c, 2 * c), "b_gates": b_gates,
+                "w_mix": _kernel(k2, 1, in_features + c, c)}
     return {"w_gates": _kernel(k1, k, in_features + c, 2 * c), "b_gates": b_gates,
             "w_cand": _kernel(k2, k, in_features + c, c), "b_cand": _bias(bias_hw, c)}
 
 
-def gru_step(params: Params, h: jax.Array, x: jax.Array, spec: LayerSpec) -> jax.Array:
+def gru_step(params: Params, h: jax.Array, x: jax.Array, spec: LayerSpec,
+             ctx: dict | None = None) -> jax.Array:
     """One convolutional GRU update (thesis eqs 4.2-4.5, "x + h" = channel stacking):
 
         f  = sigmoid(W_f * [x, h] + b_f)
@@ -57,18 +65,28 @@ def gru_step(params: Params, h: jax.Array, x: jax.Array, spec: LayerSpec) -> jax
         h~ = tanh(W * [x, r o h] + b)
         h' = f o h + (1 - f) o h~
 
+    With a layout context (chapter 6, eqs 6.2-6.4): Dynamic Biases add per-pixel `b_gates`,
+    `b_cand` to the biases; Dynamic Kernels replace the candidate convolution by per-pixel
+    kernels K_ij applied after a 1x1 channel mix M, h~ = tanh(dynamic_conv(M [x, r o h], K)).
+
     Args:
       h: `(..., H, W, C)` previous state of this layer.
       x: `(..., H, W, C_in)` this layer's input (previous layer's new state, or the observation).
+      ctx: this layer's entry of `dtrack.layout_net.layout_context`, or None.
     Returns:
       h': `(..., H, W, C)`.
     """
-    c = spec.features
+    c, ctx = spec.features, ctx or {}
     gates = conv2d(jnp.concatenate([x, h], -1), params["w_gates"], spec.dilation)
-    gates = jax.nn.sigmoid(gates + params["b_gates"])
+    gates = jax.nn.sigmoid(gates + params["b_gates"] + ctx.get("b_gates", 0.0))
     f, r = gates[..., :c], gates[..., c:]
-    cand = conv2d(jnp.concatenate([x, r * h], -1), params["w_cand"], spec.dilation)
-    cand = jnp.tanh(cand + params["b_cand"])
+    z = jnp.concatenate([x, r * h], -1)
+    if "kernels" in ctx:
+        kernels = jnp.broadcast_to(ctx["kernels"], h.shape[:-1] + ctx["kernels"].shape[-2:])
+        cand = jnp.tanh(dynamic_conv(conv2d(z, params["w_mix"]), kernels, spec.dilation))
+    else:
+        cand = conv2d(z, params["w_cand"], spec.dilation)
+        cand = jnp.tanh(cand + params["b_cand"] + ctx.get("b_cand", 0.0))
     return f * h + (1.0 - f) * cand
 
 
@@ -78,8 +96,11 @@ def rnn_step(params: Params, h: jax.Array, x: jax.Array, spec: LayerSpec) -> jax
                           + params["b"])
 
 
-def layer_step(params: Params, h: jax.Array, x: jax.Array, spec: LayerSpec) -> jax.Array:
-    return (gru_step if spec.kind == "gru" else rnn_step)(params, h, x, spec)
+def layer_step(params: Params, h: jax.Array, x: jax.Array, spec: LayerSpec,
+               ctx: dict | None = None) -> jax.Array:
+    if spec.kind == "gru":
+        return gru_step(params, h, x, spec, ctx)
+    return rnn_step(params, h, x, spec)
 
 
 def init_cell(key: jax.Array, cfg: TrackerConfig) -> Params:
@@ -95,30 +116,42 @@ def init_cell(key: jax.Array, cfg: TrackerConfig) -> Params:
         in_features = cfg.encoder_features
     layers = []
     for l, spec in enumerate(cfg.layers):
-        layers.append(init_layer(keys[l + 1], spec, in_features, bias_hw))
+        layers.append(init_layer(keys[l + 1], spec, in_features, bias_hw,
+                                 dynamic_kernels=cfg.dynamic == "kernels"))
         in_features = spec.features
     params["layers"] = layers
+    if cfg.dynamic != "none":  # its own key, so the other parameters are as without it
+        params["layout_net"] = init_layout_net(jax.random.fold_in(key, 6), cfg)
     params["decoder"] = {"w": _kernel(keys[-1], cfg.decoder_kernel, cfg.decoder_features, 1),
                          "b": _bias(None, 1, math.log(cfg.prior_occupancy
                                                       / (1.0 - cfg.prior_occupancy)))}
     return params
 
 
+def context(params: Params, layout: jax.Array | None, cfg: TrackerConfig) -> tuple | None:
+    """The layout-conditioned biases or kernels of every layer (None for models without)."""
+    if cfg.dynamic == "none":
+        return None
+    return layout_context(params["layout_net"], layout, cfg)
+
+
 def cell_update(params: Params, hs: tuple[jax.Array, ...], x: jax.Array,
-                cfg: TrackerConfig) -> tuple[jax.Array, ...]:
+                cfg: TrackerConfig, ctx: tuple | None = None) -> tuple[jax.Array, ...]:
     """F1 of the thesis: new hidden state of every layer from the old ones and the input.
 
     Args:
       hs: per layer `(..., H, W, C_l)`.
       x: `(..., H, W, input_channels)` observation (zeros when blanked).
+      ctx: per-layer layout context from `context` (layout-conditioned models only).
     """
     inp = x
     if cfg.encoder_features:
         enc = params["encoder"]
         inp = jax.nn.sigmoid(conv2d(inp, enc["w"]) + enc["b"])
     new = []
-    for p, h, spec in zip(params["layers"], hs, cfg.layers):
-        inp = layer_step(p, h, inp, spec)
+    ctx = ctx or (None,) * len(cfg.layers)
+    for p, h, spec, c in zip(params["layers"], hs, cfg.layers, ctx):
+        inp = layer_step(p, h, inp, spec, c)
         new.append(inp)
     return tuple(new)
 

@@ -45,6 +45,16 @@ class TrackerConfig:
       cells that are occupied in typical scenes (~2% in the synthetic datasets), so that training
       starts from the base rate instead of first spending hundreds of steps learning it (the
       "prior" initialisation of Lin et al. 2017). The thesis does not say how it initialised.
+    layout_channels: channels of the road-layout image `(H, W, C_layout)` read by the
+      filter-generating network (chapter 6); 0 = the model does not see a layout.
+    dynamic: what the filter-generating network produces at every pixel (thesis Table 6.2):
+      'none', 'biases' (b_f, b_r, b_h of eqs 6.2-6.4, added to the per-map biases) or 'kernels'
+      (per-pixel kernels of the candidate update, dtrack.dynconv; gates keep ordinary
+      convolutions; no candidate bias).
+    layout_features / layout_kernel / layout_depth: the filter-generating CNN (ReLU convolutions
+      on the layout, then one 1x1 head per recurrent layer); default receptive field 9x9.
+    dynamic_init_scale: initial scale of the dynamic-kernel head relative to the Glorot scale
+      of the other weights (thesis: 1/50).
     """
 
     name: str
@@ -59,6 +69,12 @@ class TrackerConfig:
     cell_size: float = 0.2
     input_channels: int = 2
     prior_occupancy: float = 0.02
+    layout_channels: int = 0
+    dynamic: str = "none"
+    layout_features: int = 16
+    layout_kernel: int = 5
+    layout_depth: int = 2
+    dynamic_init_scale: float = 1.0 / 50.0
 
     def __post_init__(self):
         if self.decode not in ("last", "all"):
@@ -70,6 +86,12 @@ class TrackerConfig:
                 raise ValueError(f"LayerSpec.kind must be 'gru' or 'rnn', got {spec.kind!r}")
             if spec.kernel % 2 == 0 or spec.kernel < 1:
                 raise ValueError(f"LayerSpec.kernel must be odd and >= 1, got {spec.kernel}")
+        if self.dynamic not in ("none", "biases", "kernels"):
+            raise ValueError(f"TrackerConfig.dynamic must be 'none', 'biases' or 'kernels', got "
+                             f"{self.dynamic!r}")
+        if self.dynamic != "none" and (self.layout_channels < 1
+                                       or any(s.kind != "gru" for s in self.layers)):
+            raise ValueError(f"dynamic {self.dynamic!r} needs layout_channels >= 1 and GRU layers")
         if len(self.grid_shape) != 2 or min(self.grid_shape) < 1:
             raise ValueError(f"TrackerConfig.grid_shape must be (H, W) > 0, got {self.grid_shape}")
 
@@ -124,16 +146,31 @@ _ARCHS: dict[str, dict] = {
 
 NAMES: tuple[str, ...] = tuple(_ARCHS)
 
+_CH6_LAYERS = tuple(LayerSpec("gru", 9, 5) for _ in range(2))  # thesis 6.4.1: 2 x 9 GRU, 5x5
+_CONTEXT_ARCHS: dict[str, dict] = {
+    # Chapter 6, Table 6.2; full hidden state decoded 7x7. The OSM experiment uses 3 layers
+    # (`layers=` override). The layout-conditioned ones need a layout at every call, hence they
+    # are listed apart from NAMES.
+    "Baseline": dict(layers=_CH6_LAYERS, decode="all"),
+    "StaticBiases": dict(layers=_CH6_LAYERS, decode="all", static_biases=True),
+    "DynamicBiases": dict(layers=_CH6_LAYERS, decode="all", dynamic="biases", layout_channels=2),
+    "DynamicKernels": dict(layers=_CH6_LAYERS, decode="all", dynamic="kernels",
+                           layout_channels=2),
+}
+CONTEXT_NAMES: tuple[str, ...] = tuple(_CONTEXT_ARCHS)
+
 
 def build(name: str, *, grid_shape: tuple[int, int] = (100, 100), cell_size: float = 0.2,
           **overrides) -> TrackerConfig:
     """The named architecture for a grid, with optional field overrides (e.g. `layers=...`).
 
-    Raises ValueError listing the known names when `name` is unknown.
+    Names are those of `NAMES` (chapters 4-5) and `CONTEXT_NAMES` (chapter 6). Raises ValueError
+    listing the known names when `name` is unknown.
     """
-    if name not in _ARCHS:
-        raise ValueError(f"unknown tracker name {name!r}; known: {', '.join(NAMES)}")
-    fields = dict(_ARCHS[name], grid_shape=tuple(grid_shape), cell_size=float(cell_size))
+    archs = {**_ARCHS, **_CONTEXT_ARCHS}
+    if name not in archs:
+        raise ValueError(f"unknown tracker name {name!r}; known: {', '.join(archs)}")
+    fields = dict(archs[name], grid_shape=tuple(grid_shape), cell_size=float(cell_size))
     fields.update(overrides)
     return TrackerConfig(name=name, **fields)
 
@@ -146,4 +183,4 @@ def with_features(cfg: TrackerConfig, features: int, kernel: int | None = None) 
     return cfg.replace(layers=layers)
 
 
-__all__ = ["LayerSpec", "TrackerConfig", "NAMES", "build", "with_features"]
+__all__ = ["LayerSpec", "TrackerConfig", "NAMES", "CONTEXT_NAMES", "build", "with_features"]

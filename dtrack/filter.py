@@ -19,6 +19,12 @@ Frames and shapes (see docs/conventions.md):
     state into the new frame by bilinear sampling (thesis Algorithm 3), then update it.
   * Outputs are occupancy probabilities `(..., H, W)` (`*_logits` variants give logits).
   * Leading batch dims are allowed everywhere and handled natively (no vmap needed).
+  * `layout` is `(..., H, W, C_layout)`: the road-layout image of the layout-conditioned models
+    of chapter 6 (`CONTEXT_NAMES`: DynamicBiases, DynamicKernels), on the same grid as `obs` and
+    constant over a sequence; required by them, ignored by the others.
+
+    cfg = dt.build("DynamicKernels", grid_shape=(63, 63), cell_size=1.0)
+    probs, state = dt.run(cfg, params, obs_seq, layout=layout)   # (T, 63, 63, 2), (63, 63, 2)
 
 Everything is a pure function of `(cfg, params, state, inputs)`; `cfg` is a hashable
 `TrackerConfig` (static under jit). The time loop of `run` is a visible `lax.scan`.
@@ -33,12 +39,12 @@ import numpy as np
 from jax import lax
 
 from dtrack import cell as _cell
-from dtrack.configs import NAMES, TrackerConfig, build
+from dtrack.configs import CONTEXT_NAMES, NAMES, TrackerConfig, build
 from dtrack.warp import warp as _warp
 
 State = tuple  # per layer (..., H, W, C_l)
 
-__all__ = ["NAMES", "TrackerConfig", "build", "init_params", "init_state", "step",
+__all__ = ["NAMES", "CONTEXT_NAMES", "TrackerConfig", "build", "init_params", "init_state", "step",
            "step_logits", "run", "run_logits", "predict", "blank_inputs", "sequence_loss",
            "count_params"]
 
@@ -89,6 +95,28 @@ def _check_ego(cfg: TrackerConfig, ego, lead: tuple[int, ...], name: str = "ego"
         raise ValueError(f"{name} contains NaN or infinite values: {np.asarray(ego)}")
 
 
+def _check_layout(cfg: TrackerConfig, layout, lead: tuple[int, ...]) -> None:
+    if cfg.dynamic == "none":
+        return
+    want = (*cfg.grid_shape, cfg.layout_channels)
+    if layout is None:
+        raise ValueError(f"model {cfg.name!r} is conditioned on the road layout: pass layout with "
+                         f"shape {want} (or batched {lead + want})")
+    shape = tuple(np.shape(layout))
+    try:
+        ok = shape[-3:] == want and np.broadcast_shapes(shape[:-3], lead) == lead
+    except ValueError:
+        ok = False
+    if not ok:
+        raise ValueError(f"layout must have shape (..., {want[0]}, {want[1]}, {want[2]}) "
+                         f"broadcastable to the observations' batch {lead}, got "
+                         f"{tuple(np.shape(layout))}")
+
+
+def _layout(cfg: TrackerConfig, layout):
+    return None if cfg.dynamic == "none" else jnp.asarray(layout, jnp.float32)
+
+
 def _check_state(cfg: TrackerConfig, state, lead: tuple[int, ...]) -> None:
     shapes = tuple(tuple(np.shape(h)) for h in state)
     want = tuple(lead + (*cfg.grid_shape, c) for c in cfg.hidden_features)
@@ -110,25 +138,33 @@ def _warp_state(cfg: TrackerConfig, state: State, ego: jax.Array) -> State:
     return tuple(jnp.split(warped, splits, axis=-1))
 
 
-def _step(cfg: TrackerConfig, params: dict, state: State, obs: jax.Array,
-          ego: jax.Array | None) -> tuple[State, jax.Array]:
+def _update(cfg: TrackerConfig, params: dict, state: State, obs: jax.Array,
+            ego: jax.Array | None, ctx: tuple | None) -> tuple[State, jax.Array]:
     if cfg.ego_warp:
         state = _warp_state(cfg, state, ego)
-    state = _cell.cell_update(params, state, obs, cfg)
+    state = _cell.cell_update(params, state, obs, cfg, ctx)
     return state, _cell.decode(params, state, cfg)
 
 
+def _step(cfg: TrackerConfig, params: dict, state: State, obs: jax.Array,
+          ego: jax.Array | None, layout: jax.Array | None = None) -> tuple[State, jax.Array]:
+    return _update(cfg, params, state, obs, ego, _cell.context(params, layout, cfg))
+
+
 def _run(cfg: TrackerConfig, params: dict, state: State, obs: jax.Array,
-         ego: jax.Array | None, unroll: bool | int = 1) -> tuple[jax.Array, State]:
+         ego: jax.Array | None, unroll: bool | int = 1,
+         layout: jax.Array | None = None) -> tuple[jax.Array, State]:
     """obs (..., T, H, W, C) -> logits (..., T, H, W); the time loop is a lax.scan (`unroll`
-    only exists for the scan-versus-unrolled benchmark)."""
+    only exists for the scan-versus-unrolled benchmark). The layout context is computed once,
+    before the scan."""
     t_axis = obs.ndim - 4
     xs = (jnp.moveaxis(obs, t_axis, 0),
           None if ego is None else jnp.moveaxis(ego, ego.ndim - 2, 0))
+    ctx = _cell.context(params, layout, cfg)
 
     def body(carry, x):
         o, e = x
-        carry, logits = _step(cfg, params, carry, o, e)
+        carry, logits = _update(cfg, params, carry, o, e, ctx)
         return carry, logits
 
     state, logits = lax.scan(body, state, xs, unroll=unroll)
@@ -140,17 +176,19 @@ _run_jit = jax.jit(_run, static_argnums=(0, 5))
 
 
 # ----------------------------------------------------------------------------- public API
-def step_logits(cfg: TrackerConfig, params: dict, state: State, obs, ego=None):
+def step_logits(cfg: TrackerConfig, params: dict, state: State, obs, ego=None, layout=None):
     """Like `step` but returns occupancy logits."""
     _check_obs(cfg, obs)
     lead = tuple(np.shape(obs))[:-3]
     _check_state(cfg, state, lead)
     _check_ego(cfg, ego, lead)
+    _check_layout(cfg, layout, lead)
     ego = None if not cfg.ego_warp else jnp.asarray(ego, jnp.float32)
-    return _step_jit(cfg, params, tuple(state), jnp.asarray(obs, jnp.float32), ego)
+    return _step_jit(cfg, params, tuple(state), jnp.asarray(obs, jnp.float32), ego,
+                     _layout(cfg, layout))
 
 
-def step(cfg: TrackerConfig, params: dict, state: State, obs, ego=None):
+def step(cfg: TrackerConfig, params: dict, state: State, obs, ego=None, layout=None):
     """One filter update: returns `(new_state, occupancy probabilities (..., H, W))`.
 
     Args:
@@ -158,14 +196,17 @@ def step(cfg: TrackerConfig, params: dict, state: State, obs, ego=None):
       obs: `(..., H, W, 2)` visibility and occupancy grids of this time step (zeros = no input).
       ego: `(..., 3)` motion since the previous step (required for `ego_warp` models, ignored
         by the others).
+      layout: `(..., H, W, C_layout)` road layout (required for the layout-conditioned models,
+        ignored by the others). `run` computes its filters once per sequence; `step` every call.
     """
-    state, logits = step_logits(cfg, params, state, obs, ego)
+    state, logits = step_logits(cfg, params, state, obs, ego, layout)
     return state, jax.nn.sigmoid(logits)
 
 
-def run_logits(cfg: TrackerConfig, params: dict, obs, ego=None, state: State | None = None):
-    """Filter a whole sequence: obs `(..., T, H, W, 2)`, ego `(..., T, 3)` ->
-    `(logits (..., T, H, W), final_state)`."""
+def run_logits(cfg: TrackerConfig, params: dict, obs, ego=None, state: State | None = None,
+               layout=None):
+    """Filter a whole sequence: obs `(..., T, H, W, 2)`, ego `(..., T, 3)`, layout
+    `(..., H, W, C_layout)` -> `(logits (..., T, H, W), final_state)`."""
     _check_obs(cfg, obs, time_axis=True)
     shape = tuple(np.shape(obs))
     lead = shape[:-4]
@@ -173,18 +214,22 @@ def run_logits(cfg: TrackerConfig, params: dict, obs, ego=None, state: State | N
     if state is None:
         state = init_state(cfg, lead)
     _check_state(cfg, state, lead)
+    _check_layout(cfg, layout, lead)
     ego = None if not cfg.ego_warp else jnp.asarray(ego, jnp.float32)
-    return _run_jit(cfg, params, tuple(state), jnp.asarray(obs, jnp.float32), ego)
+    return _run_jit(cfg, params, tuple(state), jnp.asarray(obs, jnp.float32), ego, 1,
+                    _layout(cfg, layout))
 
 
-def run(cfg: TrackerConfig, params: dict, obs, ego=None, state: State | None = None):
+def run(cfg: TrackerConfig, params: dict, obs, ego=None, state: State | None = None,
+        layout=None):
     """Filter a whole sequence with `lax.scan`; returns `(probabilities (..., T, H, W), state)`.
     Equal to calling `step` in a Python loop."""
-    logits, state = run_logits(cfg, params, obs, ego, state)
+    logits, state = run_logits(cfg, params, obs, ego, state, layout)
     return jax.nn.sigmoid(logits), state
 
 
-def predict(cfg: TrackerConfig, params: dict, state: State, n_steps: int, ego=None):
+def predict(cfg: TrackerConfig, params: dict, state: State, n_steps: int, ego=None,
+            layout=None):
     """Predict `n_steps` ahead from `state` with blanked (all-zero) inputs.
 
     ego: `(..., n_steps, 3)` expected motion of the sensor for each future step (e.g. from the
@@ -194,7 +239,7 @@ def predict(cfg: TrackerConfig, params: dict, state: State, n_steps: int, ego=No
         raise ValueError(f"n_steps must be >= 1, got {n_steps}")
     lead = tuple(np.shape(state[0]))[:-3]
     obs = jnp.zeros((*lead, int(n_steps), *cfg.grid_shape, cfg.input_channels), jnp.float32)
-    probs, _ = run(cfg, params, obs, ego, state)
+    probs, _ = run(cfg, params, obs, ego, state, layout)
     return probs
 
 
@@ -210,15 +255,24 @@ def sequence_loss(cfg: TrackerConfig, params: dict, batch: dict,
     cross-entropy against the observed occupancy, counted only on cells visible in that
     (un-blanked) frame.
 
-    batch: `visibility`, `occupancy` `(B, T, H, W)`, `shown` `(T,)` bool, and `ego` `(B, T, 3)`.
+    batch: `visibility`, `occupancy` `(B, T, H, W)`, `shown` `(T,)` bool, `ego` `(B, T, 3)`, and
+      `layout` `(B, H, W, C_layout)` for the layout-conditioned models. Optional `keep`
+      `(T, H, W)`: where True, the input stays visible at blanked steps (the OSM schedule keeps a
+      5-cell border).
     Returns the mean loss and `{'logits': (B, T, H, W)}`. Not input-checked: it is jitted inside
     the training loop; `experiments` build the batches.
     """
     from dtrack.losses import masked_bce
 
     vis, occ = batch["visibility"], batch["occupancy"]
-    obs = blank_inputs(jnp.stack([vis, occ], -1), batch["shown"])
+    obs = jnp.stack([vis, occ], -1)
+    shown = batch["shown"]
+    if "keep" in batch:  # per-cell schedule: shown everywhere, or only on the kept border
+        shown = jnp.logical_or(shown[:, None, None], batch["keep"])[..., None]
+        obs = obs * shown.astype(obs.dtype)
+    else:
+        obs = blank_inputs(obs, shown)
     state = init_state(cfg, vis.shape[:-3])
     ego = batch.get("ego") if cfg.ego_warp else None
-    logits, _ = _run(cfg, params, state, obs, ego, unroll)
+    logits, _ = _run(cfg, params, state, obs, ego, unroll, batch.get("layout"))
     return masked_bce(logits, occ, vis), {"logits": logits}

@@ -1,0 +1,77 @@
+"""The filter-generating network of chapter 6 (after De Brabandere et al. 2016): a small CNN on
+the road-layout image that produces, at every pixel and for every recurrent layer, either the GRU
+biases (Dynamic Biases) or the per-pixel kernels of the candidate update (Dynamic Kernels).
+
+    features = relu(conv_k(... relu(conv_k(layout)) ...))       # layout_depth convolutions
+    Dynamic Biases:  [b_f, b_r, b_h]_l = head_l(features)        # (..., H, W, 3 C_l)
+    Dynamic Kernels: K_l = head_l(features)                      # (..., H, W, k_l^2, C_l)
+
+Each head is a 1x1 convolution. The layout is constant over a sequence (static sensor), so the
+context is computed once per sequence, outside the filter's `lax.scan`, and closed over.
+"""
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+from dtrack.configs import TrackerConfig
+from dtrack.conv import conv2d
+
+Params = dict
+
+
+def _glorot(key: jax.Array, k: int, cin: int, cout: int, scale: float = 1.0) -> jax.Array:
+    lim = scale * math.sqrt(6.0 / (k * k * (cin + cout)))
+    return jax.random.uniform(key, (k, k, cin, cout), jnp.float32, -lim, lim)
+
+
+def head_channels(cfg: TrackerConfig) -> tuple[int, ...]:
+    """Output channels of each layer's head: 3 C (biases) or k^2 C (one kernel per map)."""
+    if cfg.dynamic == "biases":
+        return tuple(3 * s.features for s in cfg.layers)
+    return tuple(s.kernel ** 2 * s.features for s in cfg.layers)
+
+
+def init_layout_net(key: jax.Array, cfg: TrackerConfig) -> Params:
+    """Trunk convolutions `(k, k, F_in, F)` with zero biases, and one 1x1 head per layer. The
+    Dynamic Kernels heads start at `cfg.dynamic_init_scale` (1/50) of the Glorot scale that every
+    other weight of the tracker uses, so the generated kernels start that much smaller."""
+    keys = jax.random.split(key, cfg.layout_depth + len(cfg.layers))
+    f, k = cfg.layout_features, cfg.layout_kernel
+    trunk, cin = [], cfg.layout_channels
+    for d in range(cfg.layout_depth):
+        trunk.append({"w": _glorot(keys[d], k, cin, f), "b": jnp.zeros((f,), jnp.float32)})
+        cin = f
+    scale = cfg.dynamic_init_scale if cfg.dynamic == "kernels" else 1.0
+    heads = [{"w": _glorot(kh, 1, cin, c, scale), "b": jnp.zeros((c,), jnp.float32)}
+             for kh, c in zip(keys[cfg.layout_depth:], head_channels(cfg))]
+    return {"trunk": trunk, "heads": heads}
+
+
+def layout_context(params: Params, layout: jax.Array, cfg: TrackerConfig) -> tuple[dict, ...]:
+    """Per recurrent layer, what the cells add to their update (dtrack.cell.gru_step `ctx`).
+
+    Args:
+      params: from `init_layout_net`.
+      layout: `(..., H, W, C_layout)` road layout image.
+    Returns:
+      per layer `{'b_gates': (..., H, W, 2C), 'b_cand': (..., H, W, C)}` (biases) or
+      `{'kernels': (..., H, W, k^2, C)}` (kernels).
+    """
+    feats = layout
+    for conv in params["trunk"]:
+        feats = jax.nn.relu(conv2d(feats, conv["w"]) + conv["b"])
+    out = []
+    for head, spec in zip(params["heads"], cfg.layers):
+        y = conv2d(feats, head["w"]) + head["b"]
+        c = spec.features
+        if cfg.dynamic == "biases":
+            out.append({"b_gates": y[..., :2 * c], "b_cand": y[..., 2 * c:]})
+        else:
+            out.append({"kernels": y.reshape(y.shape[:-1] + (spec.kernel ** 2, c))})
+    return tuple(out)
+
+
+__all__ = ["init_layout_net", "layout_context", "head_channels"]

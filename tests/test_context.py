@@ -1,0 +1,110 @@
+"""Chapter 6 trackers (thesis Table 6.2): the layout-conditioned filters through the public API."""
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dtrack import filter as dt
+from dtrack.configs import CONTEXT_NAMES, build
+from dtrack.layout_net import head_channels
+
+GRID = (10, 11)
+
+
+@functools.cache
+def _setup(name):
+    cfg = build(name, grid_shape=GRID, cell_size=1.0)
+    return cfg, jax.jit(dt.init_params, static_argnums=1)(jax.random.key(0), cfg)
+
+
+def _obs(key, lead):
+    vis = (jax.random.uniform(key, (*lead, *GRID)) > 0.3).astype(jnp.float32)
+    occ = vis * (jax.random.uniform(jax.random.fold_in(key, 1), vis.shape) > 0.8)
+    return jnp.stack([vis, occ], -1)
+
+
+def _layout(seed, lead=()):
+    return (jax.random.uniform(jax.random.key(seed), (*lead, *GRID, 2)) > 0.6).astype(jnp.float32)
+
+
+def test_table_6_2_characteristics():
+    cfgs = {n: build(n, grid_shape=GRID) for n in CONTEXT_NAMES}
+    assert [(c.static_biases, c.dynamic) for c in cfgs.values()] == [
+        (False, "none"), (True, "none"), (False, "biases"), (False, "kernels")]
+    for c in cfgs.values():  # 2 layers x 9 GRU maps, 5x5, full state decoded 7x7
+        assert c.hidden_features == (9, 9) and {s.kernel for s in c.layers} == {5}
+        assert c.decode == "all" and c.decoder_kernel == 7
+    _, p = _setup("DynamicKernels")
+    assert "w_cand" not in p["layers"][0] and "b_cand" not in p["layers"][0]
+    assert p["layers"][0]["w_mix"].shape == (1, 1, 2 + 9, 9)
+    assert head_channels(cfgs["DynamicKernels"]) == (225, 225)
+    assert head_channels(cfgs["DynamicBiases"]) == (27, 27)
+
+
+@pytest.mark.parametrize("name", ["StaticBiases", "DynamicBiases"])  # others: tests below
+def test_context_models_step_with_right_shapes(name):
+    cfg, params = _setup(name)
+    state = dt.init_state(cfg, (2,))
+    new, prob = dt.step(cfg, params, state, _obs(jax.random.key(1), (2,)), layout=_layout(0))
+    assert prob.shape == (2, *GRID) and [h.shape for h in new] == [(2, *GRID, 9)] * 2
+    assert bool(jnp.all(jnp.isfinite(prob)))
+
+
+def test_dynamic_kernel_heads_start_at_one_fiftieth():
+    cfg, p = _setup("DynamicKernels")
+    _, pb = _setup("DynamicBiases")
+    ratio = float(jnp.std(p["layout_net"]["heads"][0]["w"])
+                  / jnp.std(pb["layout_net"]["heads"][0]["w"]))
+    # Same fan-in; the kernel head has 225 outputs against 27, so Glorot alone gives sqrt(...).
+    glorot = np.sqrt((16 + 27) / (16 + 225))
+    assert ratio == pytest.approx(glorot / 50, rel=0.1)
+
+
+def test_scan_equals_step_loop_and_layout_matters():
+    cfg, params = _setup("DynamicKernels")
+    obs = jnp.stack([_obs(jax.random.fold_in(jax.random.key(3), t), ()) for t in range(4)])
+    lay = _layout(1)
+    probs, _ = dt.run(cfg, params, obs, layout=lay)
+    state, loop = dt.init_state(cfg), []
+    for t in range(4):
+        state, p = dt.step(cfg, params, state, obs[t], layout=lay)
+        loop.append(p)
+    np.testing.assert_allclose(probs, jnp.stack(loop), atol=1e-5)
+    for name in ("DynamicBiases", "DynamicKernels"):
+        cfg, params = _setup(name)
+        a = dt.run_logits(cfg, params, obs, layout=_layout(1))[0]
+        b = dt.run_logits(cfg, params, obs, layout=_layout(2))[0]
+        assert float(jnp.abs(a - b).max()) > 1e-6, name
+    cfg, params = _setup("Baseline")  # ignores the layout
+    np.testing.assert_array_equal(dt.run(cfg, params, obs, layout=_layout(1))[0],
+                                  dt.run(cfg, params, obs)[0])
+
+
+def test_layout_errors():
+    cfg, params = _setup("DynamicBiases")
+    with pytest.raises(ValueError, match="conditioned on the road layout"):
+        dt.run(cfg, params, jnp.zeros((3, *GRID, 2)))
+    with pytest.raises(ValueError, match="layout must have shape"):
+        dt.run(cfg, params, jnp.zeros((3, *GRID, 2)), layout=jnp.zeros((*GRID, 3)))
+    with pytest.raises(ValueError, match="broadcastable"):
+        dt.step(cfg, params, dt.init_state(cfg, (2,)), jnp.zeros((2, *GRID, 2)),
+                layout=jnp.zeros((3, *GRID, 2)))
+    with pytest.raises(ValueError, match="needs layout_channels"):
+        build("Baseline", dynamic="kernels")
+
+
+def test_sequence_loss_gradients_reach_the_filter_generating_network():
+    cfg, params = _setup("DynamicKernels")
+    obs = jnp.stack([_obs(jax.random.fold_in(jax.random.key(4), t), (2,)) for t in range(5)], 1)
+    keep = jnp.zeros((5, *GRID), bool).at[:, 0].set(True)
+    batch = {"visibility": obs[..., 0], "occupancy": obs[..., 1], "ego": jnp.zeros((2, 5, 3)),
+             "shown": jnp.array([True, True, False, False, False]), "layout": _layout(5, (2,)),
+             "keep": keep}
+    (loss, aux), grads = jax.jit(jax.value_and_grad(
+        lambda p: dt.sequence_loss(cfg, p, batch), has_aux=True))(params)
+    assert np.isfinite(float(loss)) and aux["logits"].shape == (2, 5, *GRID)
+    for leaf in jax.tree_util.tree_leaves(grads["layout_net"]):
+        assert bool(jnp.all(jnp.isfinite(leaf)))
+    assert float(jnp.abs(grads["layout_net"]["heads"][1]["w"]).max()) > 0
