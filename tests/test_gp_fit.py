@@ -1,0 +1,97 @@
+"""gpenv.fit: reaches the optimum of a reference optimiser, vmapped restarts equal sequential
+ones, fitted values map back to natural units, and nothing recompiles across fits."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.optimize
+import threadpoolctl
+
+import gpenv
+from gpenv import gp
+from gpenv.fit import _full, _screen, adam_screen, initial_guess, restart_starts
+from gpenv.kernels import self_sq_dists
+
+BLOCKS = gpenv.Blocks((8, 1, 1), names=("bow", "d", "c"))
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _single_threaded_blas():
+    with threadpoolctl.threadpool_limits(1, "blas"):
+        yield
+
+
+def make_data(n, seed):
+    """Bag-of-words-like histograms + cross-track error + curvature -> match-count-like y."""
+    rng = np.random.default_rng(seed)
+    s = np.sort(rng.uniform(0, 1, n))
+    topics = np.stack([np.sin(2 * np.pi * (s + k / 8)) for k in range(8)], 1)
+    probs = np.exp(2 * topics) / np.exp(2 * topics).sum(1, keepdims=True)
+    bow = np.stack([rng.multinomial(60, p) for p in probs]) / 60.0
+    d = rng.choice([-1.0, -0.5, -0.25, 0.0, 0.25, 0.5, 1.0], size=n)
+    c = 0.5 * np.sin(6 * s) + 0.05 * rng.normal(size=n)
+    y = 90 * probs[:, 0] * np.exp(-np.abs(d)) - 20 * np.abs(c) + 30 + 4 * rng.normal(size=n)
+    return np.concatenate([bow, d[:, None], c[:, None]], 1), np.clip(np.round(y), 0, 150)
+
+
+def scipy_optimum(x, y_n, kernel, noise_floor, starts):
+    """Best of scipy L-BFGS-B runs on the same objective (the slow reference)."""
+    with jax.enable_x64(True):
+        d2 = self_sq_dists(jnp.asarray(x), BLOCKS)
+        vg = jax.jit(lambda u: gp.nll_and_grad(u, d2, jnp.asarray(y_n), kernel, noise_floor))
+
+        def fun(u):
+            v, g = vg(jnp.asarray(u))
+            return float(v), np.asarray(g)
+
+        results = [scipy.optimize.minimize(fun, u0, jac=True, method="L-BFGS-B", options={"maxiter": 1000}) for u0 in starts]
+    return min(r.fun for r in results)
+
+
+@pytest.mark.parametrize("kernel, seed", [("matern32", 0), ("matern52", 1)])
+def test_fit_reaches_the_scipy_optimum(kernel, seed):
+    x, y = make_data(180, seed)
+    fitted = gpenv.fit(x, y, BLOCKS, kernel=kernel, seed=seed)
+    y_n = (y - fitted.y_mean) / fitted.y_std
+    d2 = np.stack([((x[:, None, s] - x[None, :, s]) ** 2).sum(-1) for s in BLOCKS.slices])
+    ls0, sf2, sn2 = initial_guess(d2, y_n)
+    u0 = gp.unconstrain(ls0, sf2, sn2, 1e-6)
+    ref = scipy_optimum(x, y_n, kernel, 1e-6, restart_starts(u0, 6, seed + 100, 1.0))
+    assert fitted.nll_normalised <= ref + 0.1
+    assert fitted.info.converged and fitted.info.iterations > 0
+    np.testing.assert_allclose(fitted.nll, fitted.nll_normalised + 180 * np.log(fitted.y_std), rtol=1e-12)
+
+
+def test_vmapped_restarts_equal_sequential():
+    x, y = make_data(60, 2)
+    y_n = (y - y.mean()) / y.std()
+    with jax.enable_x64(True):
+        d2 = self_sq_dists(jnp.asarray(x), BLOCKS)
+        U0 = jnp.asarray(restart_starts(np.zeros(5), 4, 0, 1.0))
+        kw = dict(kernel="matern32", noise_floor=1e-6, steps=20, learning_rate=0.05)
+        run = jax.jit(lambda u: adam_screen(u, d2, jnp.asarray(y_n), **kw))
+        sequential = np.stack([run(u) for u in U0])
+        vmapped, full = _screen(U0, x, y_n, d2, jnp.asarray(y_n), BLOCKS, "matern32", 1e-6, 20, 0.05)
+        values = [gp.nll_value(u, d2, jnp.asarray(y_n), "matern32", 1e-6) for u in sequential]
+    np.testing.assert_allclose(vmapped, sequential, rtol=1e-6, atol=1e-8)  # ulp-level batching differences
+    np.testing.assert_allclose(full, values, rtol=1e-8)
+
+
+def test_fitted_values_map_back_to_natural_units_and_compile_once():
+    x, y = make_data(120, 3)
+    a = gpenv.fit(x, y, BLOCKS, restarts=3)
+    cache = (_screen._cache_size(), _full._cache_size())
+    b = gpenv.fit(x, 10 * y + 5, BLOCKS, restarts=3)  # same normalised targets
+    assert (_screen._cache_size(), _full._cache_size()) == cache  # no retrace, no recompile
+    np.testing.assert_allclose(b.params.lengthscales, a.params.lengthscales, rtol=1e-6)
+    np.testing.assert_allclose(b.params.signal_std, 10 * a.params.signal_std, rtol=1e-6)
+    np.testing.assert_allclose(b.params.noise_std, 10 * a.params.noise_std, rtol=1e-6)
+    np.testing.assert_allclose(b.nll, a.nll + 120 * np.log(10.0), rtol=1e-6)
+    pa, pb = gpenv.predict(a, x[:9]), gpenv.predict(b, x[:9])
+    np.testing.assert_allclose(pb.mean, 10 * pa.mean + 5, rtol=1e-6)
+    np.testing.assert_allclose(pb.var_noisy, 100 * pa.var_noisy, rtol=1e-5)
+    assert set(a.lengthscales_by_block()) == {"bow", "d", "c"}
+    assert a.params.lengthscales.dtype == np.float64 and a.info.wall_time_s > 0
+    # Fitted noise is about the simulated 4 matches (rounding adds ~0.3).
+    assert 2.5 < a.params.noise_std < 6.0
