@@ -118,6 +118,11 @@ _sq_dists = jax.jit(self_sq_dists, static_argnames=("blocks",))
 # ---------------------------------------------------------------------------------------------
 
 
+def host_sq_dists(x: np.ndarray, blocks: Blocks) -> np.ndarray:
+    """Per-block squared distances (B, M, M) in NumPy, for the small screening subset."""
+    return np.stack([((x[:, None, s] - x[None, :, s]) ** 2).sum(-1) for s in blocks.slices])
+
+
 def initial_guess(d2_sub: np.ndarray, y_n: np.ndarray) -> tuple[np.ndarray, float, float]:
     """Median heuristic per block and a 10:1 signal-to-noise split of E[y_n^2].
 
@@ -156,13 +161,13 @@ def fit(
     restarts: int = 8,
     seed: int = 0,
     normalise: str = "mean_std",
-    screen_size: int = 256,
-    screen_steps: int = 100,
-    screen_lr: float = 0.05,
+    screen_size: int = 128,
+    screen_steps: int = 60,
+    screen_lr: float = 0.1,
     restart_spread: float = 1.0,
     max_iter: int = 200,
     gtol: float = 1e-3,
-    ftol: float = 1e-12,
+    ftol: float = 2.2e-9,
     noise_floor: float = 1e-6,
 ) -> FittedGP:
     """Fit the GP hyperparameters by maximising the log marginal likelihood; float64 throughout.
@@ -195,7 +200,7 @@ def fit(
     rng = np.random.default_rng(seed)
     sub = np.sort(rng.choice(n, size=min(n, screen_size), replace=False))
     d2 = _sq_dists(x, blocks)
-    ls0, sf2_0, sn2_0 = initial_guess(np.asarray(d2[:, sub][:, :, sub]), y_n)
+    ls0, sf2_0, sn2_0 = initial_guess(host_sq_dists(x[sub], blocks), y_n)
     u0 = unconstrain(ls0, sf2_0, max(sn2_0, 2 * noise_floor), noise_floor)
     opt_kw = dict(kernel=kernel, noise_floor=float(noise_floor), gtol=float(gtol), ftol=float(ftol))
 
@@ -203,14 +208,14 @@ def fit(
     U, screen_nll = _screen(
         U0, x[sub], y_n[sub], d2, y_n, blocks, kernel, float(noise_floor), screen_steps, screen_lr
     )
-    screen_nll = np.asarray(screen_nll)
+    U, screen_nll = np.asarray(U), np.asarray(screen_nll)  # host side: no eager JAX ops to compile
     start = int(np.argmin(np.where(np.isfinite(screen_nll), screen_nll, np.inf)))
     if not np.isfinite(screen_nll[start]):
         start, U = 0, U0  # every screened start failed: fall back to the data-driven one
 
     u, _, gmax, iters, evals, done = _full(U[start], d2, y_n, max_iter=max_iter, **opt_kw)
     del d2
-    ls, sf2, sn2 = (np.asarray(v) for v in constrain(u, noise_floor))
+    ls, sf2, sn2 = constrain(np.asarray(u), noise_floor, xp=np)
     params_n = GPParams(ls, np.sqrt(sf2), np.sqrt(sn2))
     init = GPParams(ls0, np.float64(y_std * math.sqrt(sf2_0)), np.float64(y_std * math.sqrt(sn2_0)))
     fitted = _build_fitted(x, y, blocks, kernel, params_n, y_mean, y_std)

@@ -37,6 +37,12 @@ JITTERS = (0.0, 1e-10, 1e-8, 1e-6)  # tried in turn, times the mean of diag(K)
 NORMALISATIONS = ("mean_std", "std", "none")
 
 
+def cholesky(K):
+    """Lower Cholesky factor; NaNs when K is not PD. LAPACK reads only the lower triangle, so
+    the (N^2, memory-bound) symmetrisation of ``jnp.linalg.cholesky`` is skipped."""
+    return jax.lax.linalg.cholesky(K, symmetrize_input=False)
+
+
 class NotPositiveDefiniteError(np.linalg.LinAlgError):
     """The kernel matrix stayed non positive definite after the bounded jitter escalation.
 
@@ -60,7 +66,7 @@ def cholesky_with_jitter(K):
     jitters = jnp.asarray(JITTERS, K.dtype) * scale
 
     def attempt(i):
-        L = jnp.linalg.cholesky(K + jitters[i] * eye)
+        L = cholesky(K + jitters[i] * eye)
         return L, jnp.all(jnp.isfinite(L))
 
     def body(carry):
@@ -87,24 +93,29 @@ def _potri_bytes(L: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(inv).view(np.uint8).reshape(*inv.shape, 8)
 
 
-def inverse_from_cholesky(L):
-    """K^-1 (N, N) from the lower factor of K.
+def lower_inverse_from_cholesky(L):
+    """Lower triangle of K^-1 (zeros above) from the lower factor L of K, (N, N).
 
     LAPACK ``potri`` (via a host callback: JAX wraps potrf but not potri) costs 2/3 N^3 flops,
     a third of ``cho_solve(L, I)``, and it is the dearest step of a gradient evaluation.
     """
     raw = jax.ShapeDtypeStruct((*L.shape, 8), jnp.uint8)
     raw = jax.pure_callback(_potri_bytes, raw, L, vmap_method="sequential")
-    lower = jnp.tril(jax.lax.bitcast_convert_type(raw, jnp.float64))
+    return jnp.tril(jax.lax.bitcast_convert_type(raw, jnp.float64))
+
+
+def inverse_from_cholesky(L):
+    """K^-1 (N, N), symmetric, from the lower factor of K."""
+    lower = lower_inverse_from_cholesky(L)
     return lower + jnp.tril(lower, -1).T
 
 
-def constrain(u, noise_floor: float = 0.0):
+def constrain(u, noise_floor: float = 0.0, xp=jnp):
     """Unconstrained vector u (B + 2,) -> (lengthscales (B,), signal var, noise var).
 
-    ``u = [log l_1..l_B, log sigma_f, log sqrt(sigma_n^2 - noise_floor)]``.
+    ``u = [log l_1..l_B, log sigma_f, log sqrt(sigma_n^2 - noise_floor)]``; ``xp=np`` on the host.
     """
-    return jnp.exp(u[:-2]), jnp.exp(2.0 * u[-2]), noise_floor + jnp.exp(2.0 * u[-1])
+    return xp.exp(u[:-2]), xp.exp(2.0 * u[-2]), noise_floor + xp.exp(2.0 * u[-1])
 
 
 def unconstrain(lengthscales, signal_var, noise_var, noise_floor: float = 0.0):
@@ -126,7 +137,7 @@ def nll_value(u, d2, y, kernel: str = "matern32", noise_floor: float = 0.0):
     Plain JAX (autodiff through the Cholesky works): the slow reference for the gradient tests.
     """
     *_, K = _kernel_terms(u, d2, kernel, noise_floor)
-    nll, _ = nll_from_cholesky(jnp.linalg.cholesky(K), y)
+    nll, _ = nll_from_cholesky(cholesky(K), y)
     return jnp.where(jnp.isfinite(nll), nll, jnp.inf)
 
 
@@ -139,9 +150,13 @@ def nll_and_grad(u, d2, y, kernel: str = "matern32", noise_floor: float = 0.0):
     Returns (inf, 0) where the Cholesky fails, so a line search backs off.
     """
     ls, sf2, sn2, r2, Kf, K = _kernel_terms(u, d2, kernel, noise_floor)
-    L = jnp.linalg.cholesky(K)
+    L = cholesky(K)
     nll, alpha = nll_from_cholesky(L, y)
-    W = jnp.outer(alpha, alpha) - inverse_from_cholesky(L)
+    # Every dK/dtheta is symmetric, so tr(W dK) needs only the lower triangle of W, weighted 2
+    # below the diagonal and 1 on it: no transpose of K^-1 is ever formed.
+    n = K.shape[0]
+    weights = 2.0 * jnp.tri(n, dtype=K.dtype) - jnp.eye(n, dtype=K.dtype)
+    W = weights * (jnp.outer(alpha, alpha) - lower_inverse_from_cholesky(L))
     G = sf2 * KERNELS[kernel][1](r2) * W
     g_ls = jnp.einsum("bij,ij->b", d2, G) / ls**2
     g_sf = -jnp.sum(W * Kf)

@@ -266,8 +266,10 @@ def block_sq_dists(x1, x2, blocks: Blocks):
 
 
 def self_sq_dists(x, blocks: Blocks):
-    """Per-block squared distances of a set with itself, (B, N, N), with an exact zero diagonal."""
+    """Per-block squared distances of a set with itself, (B, N, N): exactly symmetric (GEMM
+    rounding is not), with an exact zero diagonal."""
     d2 = block_sq_dists(x, x, blocks)
+    d2 = 0.5 * (d2 + jnp.swapaxes(d2, 1, 2))
     return d2 * (1.0 - jnp.eye(x.shape[0], dtype=d2.dtype))
 
 

@@ -26,7 +26,7 @@ def _single_threaded_blas():
         yield
 
 
-def make_data(n=60, seed=0):
+def make_data(n=40, seed=0):
     rng = np.random.default_rng(seed)
     bow = rng.dirichlet(np.full(6, 0.5), size=n)
     d = rng.choice([-1.0, -0.5, 0.0, 0.5, 1.0], size=(n, 1))
@@ -79,7 +79,7 @@ def test_block_length_scales_combine_squared_distances():
 
 @pytest.mark.parametrize("kernel", sorted(gpenv.KERNELS))
 def test_pair_path_equals_distance_path(kernel):
-    x, _ = make_data(30)
+    x, _ = make_data()
     pairs = gpenv.gram(x, x, PARAMS, BLOCKS, kernel)
     with jax.enable_x64(True):
         fast = gram_from_sq_dists(self_sq_dists(jnp.asarray(x), BLOCKS), PARAMS, kernel)
@@ -103,14 +103,14 @@ def test_two_point_likelihood_by_hand():
 
 @pytest.mark.parametrize("kernel", sorted(gpenv.KERNELS))
 def test_likelihood_matches_numpy_cholesky(kernel):
-    x, y = make_data(50, seed=1)
-    K = gpenv.gram(x, x, PARAMS, BLOCKS, kernel) + PARAMS.noise_std**2 * np.eye(50)
+    x, y = make_data(seed=1)
+    K = gpenv.gram(x, x, PARAMS, BLOCKS, kernel) + PARAMS.noise_std**2 * np.eye(40)
     got = gpenv.log_marginal_likelihood(PARAMS, x, y, BLOCKS, kernel)
     np.testing.assert_allclose(got, numpy_lml(K, y), rtol=1e-12)
 
 
 def test_likelihood_and_prediction_match_sklearn():
-    x, y = make_data(80, seed=2)
+    x, y = make_data(seed=2)
     xq, _ = make_data(25, seed=3)
     ref = sklearn_gp(PARAMS, BLOCKS, x, y)
     lml = gpenv.log_marginal_likelihood(PARAMS, x, y, BLOCKS)
@@ -125,7 +125,7 @@ def test_likelihood_and_prediction_match_sklearn():
 
 def test_normalised_conditioning_keeps_the_natural_unit_model():
     """'mean_std' only adds the constant mean: predictions = zero-mean GP on y - mean(y)."""
-    x, y = make_data(40, seed=4)
+    x, y = make_data(seed=4)
     fitted = gpenv.condition(PARAMS, x, y, BLOCKS)  # mean_std
     shifted = gpenv.condition(PARAMS, x, y - y.mean(), BLOCKS, normalise="none")
     a, b = gpenv.predict(fitted, x[:7]), gpenv.predict(shifted, x[:7])
@@ -141,16 +141,17 @@ def test_normalised_conditioning_keeps_the_natural_unit_model():
 
 @pytest.mark.parametrize("kernel", sorted(gpenv.KERNELS))
 def test_analytic_gradient_matches_autodiff_and_finite_differences(kernel):
-    x, y = make_data(40, seed=5)
+    x, y = make_data(seed=5)
     with jax.enable_x64(True):
         u = jnp.array([-0.5, 0.3, -0.2, 0.1, -1.0])
         d2 = self_sq_dists(jnp.asarray(x), BLOCKS)
         y = jnp.asarray(y)
-        value, grad = jax.jit(gp.nll_and_grad, static_argnums=(3, 4))(u, d2, y, kernel, 1e-6)
-        auto_value, auto = jax.value_and_grad(gp.nll_value)(u, d2, y, kernel, 1e-6)
-        custom = jax.grad(gp.nll_objective)(u, d2, y, kernel, 1e-6)
-        eps = 1e-6
-        fd = [(gp.nll_value(u.at[i].add(eps), d2, y, kernel, 1e-6) - gp.nll_value(u.at[i].add(-eps), d2, y, kernel, 1e-6)) / (2 * eps) for i in range(5)]
+        jit = lambda f: jax.jit(f, static_argnums=(3, 4))  # noqa: E731
+        value, grad = jit(gp.nll_and_grad)(u, d2, y, kernel, 1e-6)
+        auto_value, auto = jit(jax.value_and_grad(gp.nll_value))(u, d2, y, kernel, 1e-6)
+        custom = jit(jax.grad(gp.nll_objective))(u, d2, y, kernel, 1e-6)
+        nll, eps = jit(gp.nll_value), 1e-6
+        fd = [(nll(u.at[i].add(eps), d2, y, kernel, 1e-6) - nll(u.at[i].add(-eps), d2, y, kernel, 1e-6)) / (2 * eps) for i in range(5)]
     np.testing.assert_allclose(value, auto_value, rtol=1e-13)
     np.testing.assert_allclose(grad, auto, rtol=1e-9, atol=1e-10)
     np.testing.assert_allclose(custom, grad, rtol=1e-14)
@@ -161,7 +162,7 @@ def test_analytic_gradient_matches_autodiff_and_finite_differences(kernel):
 
 
 def test_batched_prediction_equals_unbatched():
-    x, y = make_data(50, seed=6)
+    x, y = make_data(seed=6)
     xq, _ = make_data(103, seed=7)
     fitted = gpenv.condition(PARAMS, x, y, BLOCKS)
     whole = gpenv.predict(fitted, xq, batch_size=4096)
@@ -173,7 +174,7 @@ def test_batched_prediction_equals_unbatched():
 
 
 def test_prediction_at_training_points_shrinks_to_the_noise():
-    x, y = make_data(50, seed=8)
+    x, y = make_data(seed=8)
     small = gpenv.GPParams(PARAMS.lengthscales, np.float64(2.0), np.float64(1e-3))
     pred = gpenv.predict(gpenv.condition(small, x, y, BLOCKS), x)
     np.testing.assert_allclose(pred.mean, y, atol=1e-4)
@@ -223,7 +224,7 @@ def test_mistakes_raise_clear_value_errors(call, match):
 
 
 def test_float64_outputs_and_global_default_stays_float32():
-    x, y = make_data(30, seed=10)
+    x, y = make_data(seed=10)
     fitted = gpenv.condition(PARAMS, x, y, BLOCKS)
     pred = gpenv.predict(fitted, x[:5])
     lml = gpenv.log_marginal_likelihood(PARAMS, x, y, BLOCKS)

@@ -10,10 +10,11 @@ import threadpoolctl
 
 import gpenv
 from gpenv import gp
-from gpenv.fit import _full, _screen, adam_screen, initial_guess, restart_starts
+from gpenv.fit import _full, _screen, adam_screen, host_sq_dists, initial_guess, restart_starts
 from gpenv.kernels import self_sq_dists
 
 BLOCKS = gpenv.Blocks((8, 1, 1), names=("bow", "d", "c"))
+N = 180  # one size everywhere, so the fits share their compilations
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -51,43 +52,44 @@ def scipy_optimum(x, y_n, kernel, noise_floor, starts):
 
 @pytest.mark.parametrize("kernel, seed", [("matern32", 0), ("matern52", 1)])
 def test_fit_reaches_the_scipy_optimum(kernel, seed):
-    x, y = make_data(180, seed)
+    x, y = make_data(N, seed)
     fitted = gpenv.fit(x, y, BLOCKS, kernel=kernel, seed=seed)
     y_n = (y - fitted.y_mean) / fitted.y_std
-    d2 = np.stack([((x[:, None, s] - x[None, :, s]) ** 2).sum(-1) for s in BLOCKS.slices])
-    ls0, sf2, sn2 = initial_guess(d2, y_n)
+    ls0, sf2, sn2 = initial_guess(host_sq_dists(x, BLOCKS), y_n)
     u0 = gp.unconstrain(ls0, sf2, sn2, 1e-6)
     ref = scipy_optimum(x, y_n, kernel, 1e-6, restart_starts(u0, 6, seed + 100, 1.0))
     assert fitted.nll_normalised <= ref + 0.1
     assert fitted.info.converged and fitted.info.iterations > 0
-    np.testing.assert_allclose(fitted.nll, fitted.nll_normalised + 180 * np.log(fitted.y_std), rtol=1e-12)
+    np.testing.assert_allclose(fitted.nll, fitted.nll_normalised + N * np.log(fitted.y_std), rtol=1e-12)
 
 
 def test_vmapped_restarts_equal_sequential():
-    x, y = make_data(60, 2)
-    y_n = (y - y.mean()) / y.std()
+    x, y = make_data(N, 2)
+    y_n = jnp.asarray((y - y.mean()) / y.std())
+    sub = np.arange(128)  # the shapes of fit()'s own screen: re-uses its compilation
     with jax.enable_x64(True):
-        d2 = self_sq_dists(jnp.asarray(x), BLOCKS)
-        U0 = jnp.asarray(restart_starts(np.zeros(5), 4, 0, 1.0))
-        kw = dict(kernel="matern32", noise_floor=1e-6, steps=20, learning_rate=0.05)
-        run = jax.jit(lambda u: adam_screen(u, d2, jnp.asarray(y_n), **kw))
+        d2, d2_sub = self_sq_dists(jnp.asarray(x), BLOCKS), self_sq_dists(jnp.asarray(x[sub]), BLOCKS)
+        U0 = jnp.asarray(restart_starts(np.zeros(5), 8, 0, 1.0))
+        kw = dict(kernel="matern32", noise_floor=1e-6, steps=60, learning_rate=0.1)
+        run = jax.jit(lambda u: adam_screen(u, d2_sub, y_n[sub], **kw))
         sequential = np.stack([run(u) for u in U0])
-        vmapped, full = _screen(U0, x, y_n, d2, jnp.asarray(y_n), BLOCKS, "matern32", 1e-6, 20, 0.05)
-        values = [gp.nll_value(u, d2, jnp.asarray(y_n), "matern32", 1e-6) for u in sequential]
+        vmapped, full = _screen(U0, x[sub], y_n[sub], d2, y_n, BLOCKS, "matern32", 1e-6, 60, 0.1)
+        value = jax.jit(lambda u: gp.nll_value(u, d2, y_n, "matern32", 1e-6))
+        values = [value(u) for u in sequential]
     np.testing.assert_allclose(vmapped, sequential, rtol=1e-6, atol=1e-8)  # ulp-level batching differences
     np.testing.assert_allclose(full, values, rtol=1e-8)
 
 
 def test_fitted_values_map_back_to_natural_units_and_compile_once():
-    x, y = make_data(120, 3)
-    a = gpenv.fit(x, y, BLOCKS, restarts=3)
+    x, y = make_data(N, 3)
+    a = gpenv.fit(x, y, BLOCKS)
     cache = (_screen._cache_size(), _full._cache_size())
-    b = gpenv.fit(x, 10 * y + 5, BLOCKS, restarts=3)  # same normalised targets
+    b = gpenv.fit(x, 10 * y + 5, BLOCKS)  # same normalised targets
     assert (_screen._cache_size(), _full._cache_size()) == cache  # no retrace, no recompile
     np.testing.assert_allclose(b.params.lengthscales, a.params.lengthscales, rtol=1e-6)
     np.testing.assert_allclose(b.params.signal_std, 10 * a.params.signal_std, rtol=1e-6)
     np.testing.assert_allclose(b.params.noise_std, 10 * a.params.noise_std, rtol=1e-6)
-    np.testing.assert_allclose(b.nll, a.nll + 120 * np.log(10.0), rtol=1e-6)
+    np.testing.assert_allclose(b.nll, a.nll + N * np.log(10.0), rtol=1e-6)
     pa, pb = gpenv.predict(a, x[:9]), gpenv.predict(b, x[:9])
     np.testing.assert_allclose(pb.mean, 10 * pa.mean + 5, rtol=1e-6)
     np.testing.assert_allclose(pb.var_noisy, 100 * pa.var_noisy, rtol=1e-5)
