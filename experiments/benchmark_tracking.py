@@ -46,8 +46,9 @@ class Config:
     """Frames per training sequence."""
     repeats: int = 3
     """Timed repetitions per measurement (median reported), after one warm-up."""
-    skip_scan_lax: bool = False
-    """Skip the slow scan + lax-gradient variant (it can take minutes at the paper size)."""
+    scan_lax_sizes: tuple[str, ...] = ("smoke", "quick")
+    """Sizes at which the slow lax.scan + JAX-gradient variant is also timed (it takes minutes
+    per step at the paper size on 2 CPU cores)."""
     out: str = "results"
     """Root folder of the results."""
 
@@ -73,10 +74,10 @@ def _batch(key, b, t, grid):
             "shown": jnp.asarray(tracking.schedule(t, t // 2, t - t // 2))}
 
 
-def _train_step_times(cfg: Config, tcfg, params, batch) -> dict:
+def _train_step_times(cfg: Config, size: str, tcfg, params, batch) -> dict:
     out = {}
     for name, (conv_fn, unroll) in _VARIANTS.items():
-        if name == "scan_lax_conv" and cfg.skip_scan_lax:
+        if name == "scan_lax_conv" and size not in cfg.scan_lax_sizes:
             continue
         cell.conv2d = conv_fn  # the cells look the convolution up at trace time
         try:
@@ -117,7 +118,7 @@ def main(cfg: Config) -> dict:
         tcfg = tracker_config(ms_cfg, "GRU3_VO")
         params = dt.init_params(jax.random.key(0), tcfg)
         batch = _batch(jax.random.key(1), cfg.batch_size, cfg.seq_len, tcfg.grid_shape)
-        steps = _train_step_times(cfg, tcfg, params, batch)
+        steps = _train_step_times(cfg, size, tcfg, params, batch)
         ref = steps["unrolled_lax_conv"]
         row = {f"train_step_s/{k}": v for k, v in steps.items()}
         row.update({f"ratio_to_unrolled_lax/{k}": v / ref for k, v in steps.items()})
