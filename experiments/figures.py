@@ -66,6 +66,15 @@ def _input_image(vis: np.ndarray, occ: np.ndarray) -> np.ndarray:
     return img
 
 
+def _draw_input(ax, visibility: np.ndarray, occupancy: np.ndarray, shown: bool) -> None:
+    if shown:
+        ax.imshow(_input_image(visibility, occupancy), cmap="gray", vmin=0, vmax=1)
+    else:
+        ax.imshow(np.full(visibility.shape, 0.5), cmap="gray", vmin=0, vmax=1)
+        ax.text(0.5, 0.5, "no input", transform=ax.transAxes, ha="center", va="center",
+                color="w", fontsize=8)
+
+
 def plot_sequence(path: pathlib.Path, *, visibility: np.ndarray, occupancy: np.ndarray,
                   shown: np.ndarray, outcomes: dict[str, np.ndarray], ego: np.ndarray,
                   title: str, every: int = 2) -> None:
@@ -81,12 +90,7 @@ def plot_sequence(path: pathlib.Path, *, visibility: np.ndarray, occupancy: np.n
                              squeeze=False)
     for c, t in enumerate(steps):
         ax = axes[0, c]
-        if shown[t]:
-            ax.imshow(_input_image(visibility[t], occupancy[t]), cmap="gray", vmin=0, vmax=1)
-        else:
-            ax.imshow(np.full(visibility[t].shape, 0.5), cmap="gray", vmin=0, vmax=1)
-            ax.text(0.5, 0.5, "no input", transform=ax.transAxes, ha="center", va="center",
-                    color="w", fontsize=8)
+        _draw_input(ax, visibility[t], occupancy[t], shown[t])
         ax.set_title(f"t={t + 1}\ndx={ego[t, 0]:+.2f} d\u03b8={np.degrees(ego[t, 2]):+.0f}\u00b0",
                      fontsize=7)
         for r, (name, codes) in enumerate(outcomes.items(), start=1):
@@ -105,4 +109,58 @@ def plot_sequence(path: pathlib.Path, *, visibility: np.ndarray, occupancy: np.n
     fig.suptitle(title, fontsize=9)
     fig.tight_layout(rect=(0, 0.05, 1, 0.95))
     fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _outcomes_on_layout(codes: np.ndarray, layout: np.ndarray | None) -> np.ndarray:
+    """RGB image of TP/FP/FN codes with the road layout (surface light grey, markings darker)
+    drawn underneath the free and not-visible cells."""
+    rgb = np.asarray(matplotlib.colors.to_rgba_array(OUTCOME_COLOURS))[codes][..., :3]
+    if layout is not None:
+        under = np.ones(codes.shape + (3,))
+        under[layout[..., 0] > 0.5] = 0.85
+        under[layout[..., 1] > 0.5] = 0.6
+        background = (codes == 0) | (codes == 4)
+        shade = np.where(codes[..., None] == 4, 0.85, 1.0)
+        rgb = np.where(background[..., None], under * shade, rgb)
+    return rgb
+
+
+def plot_layout_sequence(path: pathlib.Path, *, layout: np.ndarray, visibility: np.ndarray,
+                         occupancy: np.ndarray, unoccluded: np.ndarray, shown: np.ndarray,
+                         outcomes: dict[str, np.ndarray], title: str, every: int = 2,
+                         sensor: tuple[float, float] | None = None) -> None:
+    """Chapter 6 qualitative sequences (Fig 6.10, 6.11, 6.21, 6.22). Rows: the input, the ground
+    truth (every object, seen or not) over the layout, then per model its TP/FP/FN map over the
+    layout; columns: time steps.
+
+    layout: (H, W, C) with channel 0 the road surface and channel 1 the markings;
+    visibility/occupancy/unoccluded: (T, H, W); outcomes: model -> (T, H, W) codes of
+    `dtrack.metrics.tp_fp_fn_image`; sensor: (row, col) of the sensor, drawn as a marker.
+    """
+    steps = list(range(0, len(shown), every))
+    rows = 2 + len(outcomes)
+    fig, axes = plt.subplots(rows, len(steps), figsize=(1.5 * len(steps), 1.6 * rows + 0.6),
+                             squeeze=False)
+    truth_codes = np.where(unoccluded > 0.5, 1, 0)
+    for c, t in enumerate(steps):
+        ax = axes[0, c]
+        _draw_input(ax, visibility[t], occupancy[t], shown[t])
+        ax.set_title(f"t={t + 1}", fontsize=7)
+        axes[1, c].imshow(_outcomes_on_layout(truth_codes[t], layout), interpolation="nearest")
+        for r, codes in enumerate(outcomes.values(), start=2):
+            axes[r, c].imshow(_outcomes_on_layout(codes[t], layout), interpolation="nearest")
+        for r in range(rows):
+            if sensor is not None:
+                axes[r, c].plot([sensor[1]], [sensor[0]], marker="^", color="orange", ms=4,
+                                clip_on=False)
+            axes[r, c].set_xticks([])
+            axes[r, c].set_yticks([])
+    for r, name in enumerate(["input", "ground truth", *outcomes]):
+        axes[r, 0].set_ylabel(name, fontsize=8)
+    handles = [plt.Rectangle((0, 0), 1, 1, color=col, ec="k", lw=0.3) for col in OUTCOME_COLOURS]
+    fig.legend(handles, OUTCOME_LABELS, loc="lower center", ncol=5, fontsize=7, frameon=False)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout(rect=(0, 0.05, 1, 0.95))
+    fig.savefig(path, dpi=100)
     plt.close(fig)

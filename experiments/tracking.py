@@ -2,7 +2,8 @@
 `dtrack` filter with `dtrack.train.fit`, and scoring it per time step with `dtrack.metrics`.
 
 A dataset is a dict of numpy arrays with a leading sequence axis: `visibility`, `occupancy`
-(N, T, H, W) uint8, `ego` (N, T, 3) float32, plus optional label maps. Batches are cast to float32
+(N, T, H, W) uint8, `ego` (N, T, 3) float32, plus optional label maps and, for the chapter 6
+experiments, the road `layout` (N, H, W, C) uint8 and its `layout_id` (N,). Batches are cast to float32
 on the fly, so 800 sequences of 20 x 45 x 45 take ~65 MB.
 """
 from __future__ import annotations
@@ -18,7 +19,7 @@ import numpy as np
 from dtrack import filter as dt
 from dtrack import metrics, train
 
-UINT8_FIELDS = ("visibility", "occupancy", "unoccluded", "dynamic")
+UINT8_FIELDS = ("visibility", "occupancy", "unoccluded", "dynamic", "layout")
 
 
 def materialise(sample: Callable[[jax.Array], object], keys: jax.Array,
@@ -28,7 +29,7 @@ def materialise(sample: Callable[[jax.Array], object], keys: jax.Array,
     parts: dict[str, list] = {}
     for start in range(0, keys.shape[0], chunk):
         seq = sample(keys[start:start + chunk])
-        for name in (*UINT8_FIELDS, "ego", "poses"):
+        for name in (*UINT8_FIELDS, "ego", "poses", "layout_id"):
             if hasattr(seq, name):
                 value = np.asarray(getattr(seq, name))
                 value = value.astype(np.uint8) if name in UINT8_FIELDS else value
@@ -36,10 +37,18 @@ def materialise(sample: Callable[[jax.Array], object], keys: jax.Array,
     return {k: np.concatenate(v) for k, v in parts.items()}
 
 
-def batch_of(data: dict[str, np.ndarray], idx: np.ndarray, shown: np.ndarray) -> dict:
-    return {"visibility": data["visibility"][idx].astype(np.float32),
-            "occupancy": data["occupancy"][idx].astype(np.float32),
-            "ego": data["ego"][idx].astype(np.float32), "shown": shown}
+def batch_of(data: dict[str, np.ndarray], idx: np.ndarray, shown: np.ndarray,
+             keep: np.ndarray | None = None) -> dict:
+    """A float32 batch for `dt.sequence_loss`; with the layout when `data` has one, and `keep`
+    (T, H, W) bool, cells that stay visible while blanked, when given."""
+    batch = {"visibility": data["visibility"][idx].astype(np.float32),
+             "occupancy": data["occupancy"][idx].astype(np.float32),
+             "ego": data["ego"][idx].astype(np.float32), "shown": shown}
+    if "layout" in data:
+        batch["layout"] = data["layout"][idx].astype(np.float32)
+    if keep is not None:
+        batch["keep"] = keep
+    return batch
 
 
 def schedule(seq_len: int, shown: int, blanked: int) -> np.ndarray:
@@ -50,7 +59,8 @@ def schedule(seq_len: int, shown: int, blanked: int) -> np.ndarray:
 
 def train_tracker(cfg: dt.TrackerConfig, init_key: jax.Array, train_data: dict, val_data: dict,
                   shown: np.ndarray, train_cfg: train.TrainConfig,
-                  ckpt_dir: pathlib.Path | None, progress: bool = True) -> train.FitResult:
+                  ckpt_dir: pathlib.Path | None, progress: bool = True,
+                  keep: np.ndarray | None = None) -> train.FitResult:
     """Self-supervised training of `cfg` (loss on visible cells, blanked inputs), resumable."""
     params = dt.init_params(init_key, cfg)
 
@@ -60,20 +70,20 @@ def train_tracker(cfg: dt.TrackerConfig, init_key: jax.Array, train_data: dict, 
         return loss, {}
 
     def make_batch(split, idx):
-        return batch_of(train_data if split == "train" else val_data, idx, shown)
+        return batch_of(train_data if split == "train" else val_data, idx, shown, keep)
 
     return train.fit(params, loss_fn, make_batch, len(train_data["ego"]), len(val_data["ego"]),
                      train_cfg, ckpt_dir=ckpt_dir, progress=progress)
 
 
 def predict_logits(cfg: dt.TrackerConfig, params: dict, data: dict, shown: np.ndarray,
-                   batch_size: int = 16) -> np.ndarray:
+                   batch_size: int = 16, keep: np.ndarray | None = None) -> np.ndarray:
     """Occupancy probabilities (N, T, H, W) of the filter on every sequence of `data`."""
     fn = jax.jit(lambda p, b: jax.nn.sigmoid(dt.sequence_loss(cfg, p, b)[1]["logits"]))
     out = []
     for start in range(0, len(data["ego"]), batch_size):
         idx = np.arange(start, min(start + batch_size, len(data["ego"])))
-        out.append(np.asarray(fn(params, batch_of(data, idx, shown))))
+        out.append(np.asarray(fn(params, batch_of(data, idx, shown, keep))))
     return np.concatenate(out)
 
 

@@ -14,8 +14,8 @@ Choices the thesis leaves open:
   staircases) at 0.75 scale (lane width 3.75, turn radius 6), so they are never seen in training.
 - The layout image `(63, 63, 2)`: channel 0 road surface, channel 1 markings (solid road edges and
   the dashed lane separator, dashes 3 x scale long every 6 x scale).
-- Objects: circles of radius 1.5, 2 to 5 per sequence, one speed per sequence uniform in
-  [0.6, 1.2] cells / step (so nobody overtakes). An object starts anywhere on its lane between
+- Objects: circles of radius 1.5, 2 to 5 per sequence, all at 1 cell / step ("deterministic
+  ... constant velocity"; `speed_min/max` draw one speed per sequence, so nobody overtakes). An object starts anywhere on its lane between
   the point where the lane enters the grid and where it leaves, or up to 2 steps before the
   entry: new objects appear only in the first 3 frames (thesis 6.4.1). Objects at least 4 cells
   apart along a lane where a draw allows. An object leaves when its lane ends (outside the grid).
@@ -110,8 +110,8 @@ class RoadLayoutsParams:
     object_radius: float = 1.5
     n_objects_min: int = 2
     n_objects_max: int = 5
-    speed_min: float = 0.6
-    speed_max: float = 1.2
+    speed_min: float = 1.0  # thesis: "deterministic ... constant velocity"; widen for variety
+    speed_max: float = 1.0
     entry_steps: float = 2.0  # objects may enter the grid up to this many steps after frame 0
     min_gap: float = 4.0
     max_range: float = 80.0

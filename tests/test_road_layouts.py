@@ -50,7 +50,7 @@ def test_objects_drive_at_constant_speed_and_enter_early(batch):
     both = valid[:, 1:] & valid[:, :-1]
     for b in range(16):  # one speed per sequence; arcs make a chord a little shorter
         s = step[b][both[b]]
-        assert s.max() <= PARAMS.speed_max + 1e-4 and s.min() >= 0.97 * s.max()
+        assert s.max() <= PARAMS.speed_max + 1e-4 and s.min() >= 0.97 * PARAMS.speed_min
     size = CFG.grid_size
     inside = (pos[..., 0] >= 0.5) & (pos[..., 0] <= size + 0.5) & (np.abs(pos[..., 1]) <= size / 2)
     inside &= valid
