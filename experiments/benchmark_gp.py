@@ -42,7 +42,6 @@ from sklearn.gaussian_process.kernels import (
 )
 
 import gpenv
-from gpenv.fit import initial_guess
 from experiments import results
 
 EXPERIMENT = "benchmark_gp"

@@ -59,7 +59,7 @@ def lbfgs_minimise(u0, d2, y, *, kernel: str, noise_floor: float, max_iter: int,
     value_and_grad = optax.value_and_grad_from_state(fun)
 
     def step(carry):
-        u, state, f_prev, _, k, evals = carry
+        u, state, _, _, k, evals = carry
         f, g = value_and_grad(u, state=state)
         updates, state = opt.update(g, state, u, value=f, grad=g, value_fn=fun)
         u = optax.apply_updates(u, updates)
@@ -163,7 +163,7 @@ def fit(
     normalise: str = "mean_std",
     screen_size: int = 128,
     screen_steps: int = 60,
-    screen_lr: float = 0.1,
+    screen_lr: float = 0.03,
     restart_spread: float = 1.0,
     max_iter: int = 200,
     gtol: float = 1e-3,
@@ -175,12 +175,15 @@ def fit(
     Args:
       x: (N, D) inputs. y: (N,) targets. blocks: block sizes summing to D (or a ``Blocks``).
       kernel: 'matern32' (thesis), 'matern52' or 'sqexp'.
-      restarts: R starts screened in parallel (vmap) on a subset; R = 1 is the data-driven start.
+      restarts: R starts screened in parallel (vmap) on a subset; R = 1 keeps only the
+        data-driven start (still moved by the screen).
       seed: seeds the perturbed starts and the screening subset.
       normalise: target normalisation, 'mean_std' (y_n = (y - mean) / std, prior mean = mean(y)),
         'std' (zero prior mean, y_n = y / rms(y)) or 'none'. Fitted values are mapped back.
       screen_size: subset size M for the restart screen (all points if N <= M).
-      screen_steps, screen_lr: Adam steps and learning rate per restart on the subset.
+      screen_steps, screen_lr: Adam steps and learning rate per restart on the subset. The
+        screen moves a start by at most ~steps * lr log units: a local polish and ranking, not a
+        search (an aggressive screen, lr 0.1, led every start into a worse basin on one problem).
       restart_spread: std of the start perturbations, in log units.
       max_iter, gtol, ftol: stopping rules of the full-data L-BFGS (see ``lbfgs_minimise``).
       noise_floor: lower bound on the noise variance, in units of the normalised target variance.

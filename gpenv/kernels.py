@@ -9,7 +9,6 @@ per-block squared distance matrices that are computed once and reused at every e
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
 from typing import Callable, NamedTuple

@@ -9,31 +9,25 @@ import scipy.optimize
 import threadpoolctl
 
 import gpenv
+from experiments import benchmark_gp
 from gpenv import gp
 from gpenv.fit import _full, _screen, adam_screen, host_sq_dists, initial_guess, restart_starts
 from gpenv.kernels import self_sq_dists
 
-BLOCKS = gpenv.Blocks((8, 1, 1), names=("bow", "d", "c"))
-N = 180  # one size everywhere, so the fits share their compilations
+N, WORDS = 150, 20  # one size everywhere, so the fits share their compilations
+BLOCKS = gpenv.Blocks((WORDS, 1, 1), names=("bow", "d", "c"))
+
+
+def make_data(n, seed):
+    """The benchmark's localisation-like data: word histograms, d, c -> match counts."""
+    x, y, _ = benchmark_gp.make_data(n, seed, WORDS)
+    return x, y
 
 
 @pytest.fixture(autouse=True, scope="module")
 def _single_threaded_blas():
     with threadpoolctl.threadpool_limits(1, "blas"):
         yield
-
-
-def make_data(n, seed):
-    """Bag-of-words-like histograms + cross-track error + curvature -> match-count-like y."""
-    rng = np.random.default_rng(seed)
-    s = np.sort(rng.uniform(0, 1, n))
-    topics = np.stack([np.sin(2 * np.pi * (s + k / 8)) for k in range(8)], 1)
-    probs = np.exp(2 * topics) / np.exp(2 * topics).sum(1, keepdims=True)
-    bow = np.stack([rng.multinomial(60, p) for p in probs]) / 60.0
-    d = rng.choice([-1.0, -0.5, -0.25, 0.0, 0.25, 0.5, 1.0], size=n)
-    c = 0.5 * np.sin(6 * s) + 0.05 * rng.normal(size=n)
-    y = 90 * probs[:, 0] * np.exp(-np.abs(d)) - 20 * np.abs(c) + 30 + 4 * rng.normal(size=n)
-    return np.concatenate([bow, d[:, None], c[:, None]], 1), np.clip(np.round(y), 0, 150)
 
 
 def scipy_optimum(x, y_n, kernel, noise_floor, starts):
@@ -50,6 +44,7 @@ def scipy_optimum(x, y_n, kernel, noise_floor, starts):
     return min(r.fun for r in results)
 
 
+# Seed 0 is multimodal: an aggressive restart screen sent every start to a basin 1.6 nats worse.
 @pytest.mark.parametrize("kernel, seed", [("matern32", 0), ("matern52", 1)])
 def test_fit_reaches_the_scipy_optimum(kernel, seed):
     x, y = make_data(N, seed)
@@ -70,10 +65,10 @@ def test_vmapped_restarts_equal_sequential():
     with jax.enable_x64(True):
         d2, d2_sub = self_sq_dists(jnp.asarray(x), BLOCKS), self_sq_dists(jnp.asarray(x[sub]), BLOCKS)
         U0 = jnp.asarray(restart_starts(np.zeros(5), 8, 0, 1.0))
-        kw = dict(kernel="matern32", noise_floor=1e-6, steps=60, learning_rate=0.1)
+        kw = dict(kernel="matern32", noise_floor=1e-6, steps=60, learning_rate=0.03)
         run = jax.jit(lambda u: adam_screen(u, d2_sub, y_n[sub], **kw))
         sequential = np.stack([run(u) for u in U0])
-        vmapped, full = _screen(U0, x[sub], y_n[sub], d2, y_n, BLOCKS, "matern32", 1e-6, 60, 0.1)
+        vmapped, full = _screen(U0, x[sub], y_n[sub], d2, y_n, BLOCKS, "matern32", 1e-6, 60, 0.03)
         value = jax.jit(lambda u: gp.nll_value(u, d2, y_n, "matern32", 1e-6))
         values = [value(u) for u in sequential]
     np.testing.assert_allclose(vmapped, sequential, rtol=1e-6, atol=1e-8)  # ulp-level batching differences
@@ -95,5 +90,5 @@ def test_fitted_values_map_back_to_natural_units_and_compile_once():
     np.testing.assert_allclose(pb.var_noisy, 100 * pa.var_noisy, rtol=1e-5)
     assert set(a.lengthscales_by_block()) == {"bow", "d", "c"}
     assert a.params.lengthscales.dtype == np.float64 and a.info.wall_time_s > 0
-    # Fitted noise is about the simulated 4 matches (rounding adds ~0.3).
-    assert 2.5 < a.params.noise_std < 6.0
+    # Fitted noise is of the order of the simulated 5 matches (clipping at 0 removes some).
+    assert 2.0 < a.params.noise_std < 8.0
