@@ -1,0 +1,327 @@
+"""Predicting the localisation envelope of visual teach and repeat (thesis chapter 3, Table 3.1).
+
+Reproduces Table 3.1 (F1 at 25 matched landmarks) for Scenario I (Route A repeats split into train
+and test; BoW vs the distance-along-path baseline DAP), II (train A, test B) and III (train B,
+test A), plus a model without appearance (x = [d, c]); Figs 3.6 and 3.9-3.11 (localisation
+quality along the routes); and the envelope as a 2D cost map (mean and std) around both routes.
+
+    python -m experiments.localisation quick      # ~12 min on 2 cores (renders, then caches them)
+    python -m experiments.localisation smoke      # seconds, tiny images (used by the tests)
+    python -m experiments.localisation paper      # denser repeats, larger vocabulary
+
+Writes results/localisation/<preset>/metrics.json (SPEC section 7) beside its PNG figures.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.metadata
+import json
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+import gpenv
+from gpenv import costmap, features
+from sims.teach_repeat import plots
+from sims.teach_repeat.collect import CollectConfig, collect_route, run_scene, vocabulary_descriptors
+from sims.teach_repeat.localiser import LocaliserConfig, localise, make_keyframe
+from sims.teach_repeat.park import build_park
+from sims.teach_repeat.renderer import Camera, render
+from sims.teach_repeat.routes import ROUTES
+
+THESIS_F1 = {"scenario_I": {"bow": 0.949, "dap": 0.939}, "scenario_II": {"bow": 0.915},
+             "scenario_III": {"bow": 0.799}}
+BLOCK_NAMES = {"bow": ("bow", "d", "c"), "dap": ("s", "d", "c"), "no_appearance": ("d", "c")}
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    preset: str = "quick"  # name of the output folder under out_dir
+    out_dir: Path = Path("results/localisation")
+    cache_dir: Path | None = Path("~/.cache/predictive-sensing/teach_repeat")  # renders; None: no cache
+    seed: int = 0  # appearance, controller, noise and GP-restart seed
+    world_seed: int = 0  # layout and textures of the park
+    image_width: int = 640  # pixels
+    image_height: int = 480  # pixels
+    focal_px: float = 500.0  # pixels (65 degree horizontal field of view at 640)
+    n_features: int = 500  # ORB features per image
+    keyframe_spacing: float = 0.5  # metres between teach keyframes
+    repeat_spacing: float = 1.0  # metres of taught path between repeat frames
+    n_far_trees: int = 80  # scattered trees dressing the horizons
+    n_words: int = 128  # vocabulary size (k-majority on route C descriptors)
+    vocab_iterations: int = 15
+    use_idf: bool = False  # tf-idf instead of plain L1-normalised word histograms
+    train_offsets: tuple[float, ...] = (-1.0, -0.25, 0.25, 1.0)  # Scenario I training repeats, metres
+    threshold: float = 25.0  # matched landmarks for "localised"
+    kernel: Literal["matern32", "matern52", "sqexp"] = "matern32"
+    prior_mean: Literal["zero", "constant"] = "zero"  # zero: the thesis's zero-mean GP
+    restarts: int = 8  # GP hyperparameter restarts
+    optimise: bool = True  # maximise the marginal likelihood; False: condition at a data-driven guess
+    max_train: int = 500  # training points per GP (a seeded subset beyond this)
+    costmap_cell: float = 0.25  # metres
+    costmap_max_offset: float = 1.5  # metres either side of the taught path
+    figures: bool = True
+
+    def __post_init__(self):
+        if self.image_width < 64 or self.image_height < 48:
+            raise ValueError(f"image size must be at least 64 x 48 pixels, got {self.image_width} x {self.image_height}")
+        if not self.keyframe_spacing > 0 or not self.repeat_spacing > 0:
+            raise ValueError(f"keyframe_spacing and repeat_spacing must be > 0 m, got "
+                             f"{self.keyframe_spacing}, {self.repeat_spacing}")
+        if self.n_words < 2 or self.restarts < 1 or self.threshold <= 0 or self.max_train < 10:
+            raise ValueError(f"need n_words >= 2, restarts >= 1, threshold > 0, max_train >= 10; got "
+                             f"{self.n_words}, {self.restarts}, {self.threshold}, {self.max_train}")
+        unknown = set(self.train_offsets) - set(CollectConfig().offsets)
+        if unknown or not self.train_offsets or len(set(self.train_offsets)) == len(CollectConfig().offsets):
+            raise ValueError(f"train_offsets must be a proper, non-empty subset of {CollectConfig().offsets}, "
+                             f"got {self.train_offsets}")
+
+    @property
+    def collect(self) -> CollectConfig:
+        camera = Camera(self.image_width, self.image_height, self.focal_px)
+        return CollectConfig(world_seed=self.world_seed, seed=self.seed, camera=camera,
+                             localiser=LocaliserConfig(n_features=self.n_features),
+                             keyframe_spacing=self.keyframe_spacing, repeat_spacing=self.repeat_spacing,
+                             n_far_trees=self.n_far_trees)
+
+
+PRESETS = {
+    "smoke": ("seconds: tiny images, sparse frames", Config(
+        preset="smoke", image_width=160, image_height=120, focal_px=125.0, n_features=150,
+        keyframe_spacing=4.0, repeat_spacing=4.0, n_far_trees=10, n_words=16, vocab_iterations=4,
+        restarts=1, optimise=False, costmap_cell=1.0)),
+    "quick": ("default, ~12 min on 2 cores", Config()),
+    "paper": ("repeat frames every 0.5 m, 256 words, 16 restarts", Config(
+        preset="paper", repeat_spacing=0.5, n_words=256, restarts=16, max_train=3000)),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class RouteData:
+    """GP-ready samples of one route (n repeat frames, N keyframes, K words)."""
+
+    name: str
+    path: features.PathSpline  # spline through the keyframe positions
+    keyframe_s: np.ndarray  # (N,) arc length of keyframes on `path`
+    keyframe_bow: np.ndarray  # (N, K)
+    n_landmarks: np.ndarray  # (N,) landmarks per keyframe
+    xy: np.ndarray  # (n, 2) repeat positions
+    offset: np.ndarray  # (n,) commanded offset of the frame's run
+    s: np.ndarray  # (n,) arc length of the projection on `path`
+    d: np.ndarray  # (n,) signed cross-track error, metres right +
+    c: np.ndarray  # (n,) curvature at s, 1/m
+    keyframe: np.ndarray  # (n,) nearest keyframe along the path
+    y: np.ndarray  # (n,) RANSAC inliers against the keyframe
+
+    def subset(self, mask: np.ndarray) -> "RouteData":
+        per_frame = ("xy", "offset", "s", "d", "c", "keyframe", "y")
+        return dataclasses.replace(self, **{k: getattr(self, k)[mask] for k in per_frame})
+
+    def inputs(self, model: str) -> tuple[np.ndarray, tuple[int, ...]]:
+        return features.envelope_inputs(model, d=self.d, c=self.c, bow=self.keyframe_bow[self.keyframe], s=self.s)
+
+
+def route_data(name: str, taught, repeats, vocab: features.Vocabulary, use_idf: bool) -> RouteData:
+    """Builds x = [b, d, c] and y for every repeat frame of a route."""
+    path = features.PathSpline.fit(taught.poses[:, :2])
+    kf_s, _ = path.project(taught.poses[:, :2])
+    bow = np.stack([features.bow_vector(vocab, taught.descriptors_of(k), use_idf=use_idf)
+                    for k in range(len(taught))])
+    xy = np.concatenate([r.poses[:, :2] for r in repeats])
+    s, d = path.project(xy)
+    keyframe = np.argmin(np.abs(s[:, None] - kf_s[None]), 1)
+    return RouteData(name, path, kf_s, bow, taught.n_landmarks, xy,
+                     np.concatenate([np.full(len(r.s), r.offset) for r in repeats]), s, d,
+                     path.curvature(s), keyframe, np.concatenate([r.n_inliers for r in repeats]).astype(float))
+
+
+def f1_score(y_true: np.ndarray, y_pred: np.ndarray, threshold: float) -> dict[str, float]:
+    """Precision, recall and F1 of the class "localised" (y >= threshold) for predicted values."""
+    t, p = np.asarray(y_true) >= threshold, np.asarray(y_pred) >= threshold
+    if t.shape != p.shape:
+        raise ValueError(f"y_true and y_pred must have one shape, got {t.shape} and {p.shape}")
+    tp, fp, fn = np.sum(t & p), np.sum(~t & p), np.sum(t & ~p)
+    return {"precision": float(tp / max(tp + fp, 1)), "recall": float(tp / max(tp + fn, 1)),
+            "f1": float(2 * tp / max(2 * tp + fp + fn, 1))}
+
+
+def guess_params(x: np.ndarray, y: np.ndarray, sizes: tuple[int, ...]) -> gpenv.GPParams:
+    """Median pairwise distance per block, signal std the rms of y, noise a third of it (no fit)."""
+    sub = x[:: max(1, len(x) // 200)]
+    ls, start = [], 0
+    for size in sizes:
+        blk = sub[:, start:start + size]
+        dist = np.sqrt(np.sum((blk[:, None] - blk[None]) ** 2, -1))
+        ls.append(float(np.median(dist[dist > 0])) if np.any(dist > 0) else 1.0)
+        start += size
+    scale = float(np.sqrt(np.mean(y**2))) or 1.0
+    return gpenv.GPParams(np.array(ls), np.float64(scale), np.float64(scale / 3))
+
+
+def fit_model(model: str, train: RouteData, cfg: Config) -> gpenv.FittedGP:
+    """The zero-mean (thesis) or constant-mean Matern GP of one model, fitted on `train`."""
+    x, sizes = train.inputs(model)
+    y = train.y
+    if len(y) > cfg.max_train:
+        keep = np.sort(np.random.default_rng(cfg.seed).choice(len(y), cfg.max_train, replace=False))
+        x, y = x[keep], y[keep]
+    blocks = gpenv.Blocks(sizes, BLOCK_NAMES[model])
+    normalise = "std" if cfg.prior_mean == "zero" else "mean_std"
+    if not cfg.optimise:
+        return gpenv.condition(guess_params(x, y, sizes), x, y, blocks, kernel=cfg.kernel, normalise=normalise)
+    return gpenv.fit(x, y, blocks, kernel=cfg.kernel, restarts=cfg.restarts, seed=cfg.seed, normalise=normalise)
+
+
+def scenario(train: RouteData, test: RouteData, models: tuple[str, ...], cfg: Config) -> dict:
+    """Fits each model on `train`, predicts `test`; scores, predictions and hyperparameters."""
+    out = {}
+    for model in models:
+        fitted = fit_model(model, train, cfg)
+        pred = gpenv.predict(fitted, test.inputs(model)[0])
+        scores = f1_score(test.y, pred.mean, cfg.threshold)
+        scores["rmse"] = float(np.sqrt(np.mean((pred.mean - test.y) ** 2)))
+        hyper = {f"l_{k}": v for k, v in fitted.lengthscales_by_block().items()}
+        hyper.update(signal_std=float(fitted.params.signal_std), noise_std=float(fitted.params.noise_std))
+        out[model] = {"scores": scores, "mean": pred.mean, "std": pred.std_noisy, "fitted": fitted,
+                      "hyper": hyper}
+    return out
+
+
+def match_statistics(data: RouteData, taught_length: float) -> dict[str, float]:
+    y = data.y
+    return {"n_frames": int(len(y)), "length_m": float(taught_length), "n_keyframes": int(len(data.keyframe_s)),
+            "min": float(y.min()), "max": float(y.max()), "mean": float(y.mean()), "median": float(np.median(y)),
+            "frac_below_20": float(np.mean(y < 20)), "frac_above_80": float(np.mean(y > 80)),
+            "frac_localised": float(np.mean(y >= 25)),
+            "landmarks_per_keyframe": float(np.mean(data.n_landmarks))}
+
+
+def _predictor(fitted):
+    def predict(x):
+        p = gpenv.predict(fitted, x)
+        return p.mean, p.std_noisy
+    return predict
+
+
+def main(cfg: Config, command: str | None = None) -> dict:
+    t0 = time.perf_counter()
+    out = Path(cfg.out_dir) / cfg.preset
+    out.mkdir(parents=True, exist_ok=True)
+    cache = None if cfg.cache_dir is None else Path(cfg.cache_dir).expanduser()
+    col = cfg.collect
+    world = build_park(col.world_seed, n_far_trees=col.n_far_trees)
+    say = lambda msg: print(f"[{time.perf_counter() - t0:7.1f}s] {msg}", flush=True)  # noqa: E731
+    desc, start = vocabulary_descriptors(col, cache_dir=cache, world=world)
+    vocab = features.build_vocabulary(desc, cfg.n_words, iterations=cfg.vocab_iterations, seed=cfg.seed)
+    if cfg.use_idf:
+        vocab = features.with_idf(vocab, [desc[a:b] for a, b in zip(start[:-1], start[1:])])
+    say(f"vocabulary: {vocab.size} words from {len(desc)} route-C descriptors")
+    data, stats, raw = {}, {}, {}
+    for name in ("A", "B"):
+        taught, repeats = collect_route(name, col, cache_dir=cache, world=world,
+                                        progress=lambda r, i, n: say(f"route {r}: repeat {i}/{n}"))
+        raw[name] = (taught, repeats)
+        data[name] = route_data(name, taught, repeats, vocab, cfg.use_idf)
+        stats[f"route_{name}"] = match_statistics(data[name], ROUTES[name].length)
+        say(f"route {name}: {stats[f'route_{name}']}")
+    render_s = time.perf_counter() - t0
+    train_I = np.isin(data["A"].offset, cfg.train_offsets)
+    results = {
+        "scenario_I": scenario(data["A"].subset(train_I), data["A"].subset(~train_I),
+                               ("bow", "dap", "no_appearance"), cfg),
+        "scenario_II": scenario(data["A"], data["B"], ("bow", "no_appearance"), cfg),
+        "scenario_III": scenario(data["B"], data["A"], ("bow", "no_appearance"), cfg),
+    }
+    tests = {"scenario_I": data["A"].subset(~train_I), "scenario_II": data["B"], "scenario_III": data["A"]}
+    for sc, res in results.items():
+        say(f"{sc}: " + ", ".join(f"{m} F1={r['scores']['f1']:.3f}" for m, r in res.items()))
+    maps = {"A": costmap.envelope_costmap(_predictor(results["scenario_I"]["bow"]["fitted"]), data["A"].path,
+                                          data["A"].keyframe_s, keyframe_bow=data["A"].keyframe_bow,
+                                          cell_size=cfg.costmap_cell, max_offset=cfg.costmap_max_offset),
+            "B": costmap.envelope_costmap(_predictor(results["scenario_II"]["bow"]["fitted"]), data["B"].path,
+                                          data["B"].keyframe_s, keyframe_bow=data["B"].keyframe_bow,
+                                          cell_size=cfg.costmap_cell, max_offset=cfg.costmap_max_offset)}
+    if cfg.figures:
+        _figures(out, data, tests, results, maps, cfg.threshold)
+        for name, (taught, repeats) in raw.items():
+            _keyframe_examples(out / f"fig3_7_keyframes_route{name}.png", name, taught, repeats, world, col)
+    metrics = {
+        "experiment": "localisation", "preset": cfg.preset,
+        "command": command if command is not None else shlex.join(sys.orig_argv),
+        "seeds": [cfg.seed], "runtime_s": round(time.perf_counter() - t0, 1),
+        "package_version": importlib.metadata.version("predictive-sensing"),
+        "tables": _tables(results, stats, vocab, len(desc), maps, render_s, cfg),
+    }
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    say(f"wrote {out / 'metrics.json'}")
+    return metrics
+
+
+def _figures(out: Path, data, tests, results, maps, threshold) -> None:
+    plots.routes_figure(out / "fig3_6_ground_truth.png",
+                        {k: (v.path.dense_xy, v.xy, v.y) for k, v in data.items()})
+    titles = {"scenario_I": "Fig 3.9 Scenario I: Route A, held-out repeats",
+              "scenario_II": "Fig 3.10 Scenario II: train Route A, test Route B",
+              "scenario_III": "Fig 3.11 Scenario III: train Route B, test Route A"}
+    for sc, res in results.items():
+        t = tests[sc]
+        panels = {"ground truth": t.y, **{f"{m} (F1 {r['scores']['f1']:.2f})": r["mean"] for m, r in res.items()}}
+        plots.quality_figure(out / f"fig_{sc}.png", t.path.dense_xy, t.xy, t.s, t.d, panels, titles[sc])
+    for name, m in maps.items():
+        how = "Scenario I model" if name == "A" else "trained on Route A only"
+        plots.costmap_figure(out / f"costmap_route{name}.png", m.mean, m.std, m.extent,
+                             data[name].path.dense_xy, f"Route {name} envelope ({how})", threshold)
+
+
+def _keyframe_examples(file: Path, route: str, taught, repeats, world, col: CollectConfig) -> None:
+    """Figs 3.7-3.8: the best and worst keyframes of the zero-offset repeat, landmarks and matches."""
+    run = int(np.argmin(np.abs(np.asarray(col.offsets))))
+    rep = repeats[run]
+    kf_mean = np.array([rep.n_inliers[rep.keyframe == k].mean() if np.any(rep.keyframe == k) else np.nan
+                        for k in range(len(taught))])
+    teach_scene, teach_seed = run_scene(route, 0, col, world)
+    rep_scene, rep_seed = run_scene(route, run + 1, col, world)
+    images, kps, matched, titles = [], [], [], []
+    for k in (int(np.nanargmax(kf_mean)), int(np.nanargmin(kf_mean))):
+        frame = render(teach_scene, col.camera, taught.poses[k], seed=teach_seed * 100003 + k)
+        kf = make_keyframe(frame, col.camera, taught.poses[k], taught.s[k], col.localiser, np.random.default_rng(k))
+        j = int(np.nonzero(rep.keyframe == k)[0][0])
+        live = render(rep_scene, col.camera, rep.poses[j], seed=rep_seed * 100003 + j)
+        loc = localise(kf, live.gray, col.camera, col.localiser)
+        ok = np.zeros(len(kf.keypoints), bool)
+        ok[loc.inliers] = True
+        images.append(frame.image)
+        kps.append(kf.keypoints[kf.has_landmark])
+        matched.append(ok[kf.has_landmark])
+        titles.append(f"Route {route} s={taught.s[k]:.1f} m: {kf.has_landmark.sum()} landmarks, "
+                      f"{loc.n_inliers} matched")
+    plots.keyframes_figure(file, images, kps, matched, titles)
+
+
+def _tables(results, stats, vocab, n_desc, maps, render_s, cfg) -> dict:
+    per = lambda key: {sc: {m: r["scores"][key] for m, r in res.items()} for sc, res in results.items()}  # noqa: E731
+    return {
+        "f1": per("f1"), "precision": per("precision"), "recall": per("recall"), "rmse": per("rmse"),
+        "thesis": THESIS_F1,
+        "match_statistics": stats,
+        "vocabulary": {"route_C": {"n_words": vocab.size, "n_descriptors": n_desc,
+                                   "length_m": ROUTES["C"].length, "tf_idf": cfg.use_idf}},
+        "hyperparameters": {f"{sc}/{m}": r["hyper"] for sc, res in results.items() for m, r in res.items()},
+        "costmap": {f"route_{k}": {"cell_size_m": m.cell_size, "rows": m.shape[0], "cols": m.shape[1],
+                                   "origin_x": m.origin[0], "origin_y": m.origin[1],
+                                   "mean_of_mean": float(np.nanmean(m.mean)),
+                                   "frac_cells_localised": float(np.nanmean(m.mean[np.isfinite(m.mean)] >= cfg.threshold))}
+                    for k, m in maps.items()},
+        "timing_s": {"collection": {"seconds": round(render_s, 1)}},
+    }
+
+
+if __name__ == "__main__":
+    import tyro
+
+    main(tyro.extras.overridable_config_cli(PRESETS))
