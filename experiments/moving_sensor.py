@@ -3,7 +3,7 @@ warp of the hidden state (GRU3_VO vs GRU3_no_VO) on Dataset 1 (static objects) a
 (static and dynamic objects). Reproduces Fig 5.12 / 5.15 (right: F1 mean +-1 std per time step,
 inputs blanked after step 10) and Fig 5.13 / 5.16 (qualitative TP/FP/FN sequences).
 
-    python -m experiments.moving_sensor            # 'quick' preset (~15-25 min on 2 CPU cores)
+    python -m experiments.moving_sensor            # 'quick' preset (~45 min on 2 CPU cores)
     python -m experiments.moving_sensor smoke      # seconds; used by the tests
     python -m experiments.moving_sensor paper      # thesis scale (GPU advised)
     python -m experiments.moving_sensor quick --steps 800 --runs 2   # override any field
