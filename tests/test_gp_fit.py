@@ -86,7 +86,8 @@ def test_fitted_values_map_back_to_natural_units_and_compile_once():
     np.testing.assert_allclose(b.params.noise_std, 10 * a.params.noise_std, rtol=1e-6)
     np.testing.assert_allclose(b.nll, a.nll + N * np.log(10.0), rtol=1e-6)
     pa, pb = gpenv.predict(a, x[:9]), gpenv.predict(b, x[:9])
-    np.testing.assert_allclose(pb.mean, 10 * pa.mean + 5, rtol=1e-6)
+    # atol: means reach ~1e3 matches, so 1e-5 is ~1e-8 of their scale (near-zero means wobble).
+    np.testing.assert_allclose(pb.mean, 10 * pa.mean + 5, rtol=1e-6, atol=1e-5)
     np.testing.assert_allclose(pb.var_noisy, 100 * pa.var_noisy, rtol=1e-5)
     assert set(a.lengthscales_by_block()) == {"bow", "d", "c"}
     assert a.params.lengthscales.dtype == np.float64 and a.info.wall_time_s > 0
