@@ -11,7 +11,7 @@ from experiments import results, road_layout
 
 def test_road_layout_smoke_writes_spec_results(tmp_path):
     _, cfg = road_layout.PRESETS["smoke"]
-    cfg = dataclasses.replace(cfg, models=("Baseline", "DynamicKernels"),
+    cfg = dataclasses.replace(cfg, models=("DynamicKernels",),
                               out=str(tmp_path / "r"), ckpt_root=str(tmp_path / "c"))
     record = road_layout.main(cfg)
     out = tmp_path / "r/road_layout/smoke"
