@@ -14,13 +14,11 @@ same command continues from the orbax checkpoints under `checkpoints/moving_sens
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import pathlib
 import time
 from dataclasses import dataclass
 
-import jax
 import numpy as np
 
 from dtrack import filter as dt
@@ -149,23 +147,6 @@ def make_datasets(cfg: Config, dataset: int) -> dict[str, dict]:
                                                                  cfg.n_test))}
 
 
-def train_and_select(cfg: Config, tcfg: dt.TrackerConfig, data: dict, tag: str):
-    """Train `cfg.runs` initialisations; return the params of the best validation loss and a
-    summary of every run."""
-    best, summaries = None, []
-    for run in range(cfg.runs):
-        ckpt = pathlib.Path(cfg.ckpt_root) / EXPERIMENT / cfg.preset / f"{tag}_run{run}"
-        fit = tracking.train_tracker(tcfg, jax.random.key(cfg.init_seed + run), data["train"],
-                                     data["val"], cfg.shown_mask, cfg.train_config(run),
-                                     ckpt.resolve(), progress=cfg.progress)
-        summaries.append({"run": run, "best_val_loss": fit.best_val, "best_step": fit.best_step,
-                          "steps_run": fit.steps_run, "stopped_early": fit.stopped_early,
-                          "train_wall_s": fit.wall_time})
-        if best is None or (fit.best_val or np.inf) < (best.best_val or np.inf):
-            best = fit
-    return best.params, summaries
-
-
 def evaluate(cfg: Config, tcfg: dt.TrackerConfig, params: dict, test: dict):
     prob = tracking.predict_logits(tcfg, params, test, cfg.shown_mask)
     f1 = tracking.f1_per_frame(prob, test)
@@ -184,7 +165,9 @@ def main(cfg: Config) -> dict:
         probs = {}
         for model in cfg.models:
             tcfg = tracker_config(cfg, model)
-            params, runs = train_and_select(cfg, tcfg, data, f"{name}_{model}")
+            params, runs = tracking.train_and_select(
+                cfg, tcfg, data, cfg.shown_mask,
+                pathlib.Path(cfg.ckpt_root) / EXPERIMENT / cfg.preset / f"{name}_{model}")
             prob, f1 = evaluate(cfg, tcfg, params, data["test"])
             probs[model] = prob
             mean, std = metrics.f1_curve(f1)

@@ -247,25 +247,6 @@ def make_datasets(cfg: Config, lay: Layouts, chunk: int = 32) -> dict[str, dict]
     return {**parts, "test": split("test", c["test"])}
 
 
-def train_and_select(cfg: Config, tcfg: dt.TrackerConfig, lay: Layouts, data: dict, tag: str):
-    """Train `cfg.runs` initialisations; the params of the best validation loss and a summary
-    of every run (steps and epochs to the best validation loss = convergence)."""
-    best, summaries = None, []
-    for run in range(cfg.runs):
-        ckpt = pathlib.Path(cfg.ckpt_root) / EXPERIMENT / cfg.preset / f"{tag}_run{run}"
-        fit = tracking.train_tracker(tcfg, jax.random.key(cfg.init_seed + run), data["train"],
-                                     data["val"], lay.shown, cfg.train_config(run),
-                                     ckpt.resolve(), progress=cfg.progress, keep=lay.keep)
-        n_train = len(data["train"]["ego"])
-        summaries.append({"run": run, "best_val_loss": fit.best_val, "best_step": fit.best_step,
-                          "epochs_to_converge": fit.best_step * cfg.batch_size / n_train,
-                          "steps_run": fit.steps_run, "stopped_early": fit.stopped_early,
-                          "train_wall_s": fit.wall_time})
-        if best is None or (fit.best_val or np.inf) < (best.best_val or np.inf):
-            best = fit
-    return best.params, summaries
-
-
 def run_layouts(cfg: Config, name: str, out: pathlib.Path) -> dict:
     """Train and score every model on one layout source; curves, tables, training summaries."""
     lay = layouts_of(cfg, name)
@@ -276,7 +257,9 @@ def run_layouts(cfg: Config, name: str, out: pathlib.Path) -> dict:
     probs = {}
     for model in cfg.models:
         tcfg = tracker_config(cfg, model, lay)
-        params, runs = train_and_select(cfg, tcfg, lay, data, f"{name}_{model}")
+        params, runs = tracking.train_and_select(
+            cfg, tcfg, data, lay.shown,
+            pathlib.Path(cfg.ckpt_root) / EXPERIMENT / cfg.preset / f"{name}_{model}", keep=lay.keep)
         res["training"][f"{name}/{model}"] = {"params": dt.count_params(params), "runs": runs}
         res["tables"]["epochs_to_converge"].setdefault(name, {})[model] = float(
             np.mean([r["epochs_to_converge"] for r in runs]))

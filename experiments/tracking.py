@@ -76,6 +76,31 @@ def train_tracker(cfg: dt.TrackerConfig, init_key: jax.Array, train_data: dict, 
                      train_cfg, ckpt_dir=ckpt_dir, progress=progress)
 
 
+def train_and_select(cfg, tcfg: dt.TrackerConfig, data: dict, shown: np.ndarray,
+                     ckpt_base: pathlib.Path, keep: np.ndarray | None = None):
+    """Train `cfg.runs` initialisations of `tcfg` (run r: key `cfg.init_seed + r`, checkpoints in
+    `ckpt_base`_run<r>); return the params of the best validation loss and a summary of every run
+    (steps and epochs to the best validation loss = convergence).
+
+    `cfg` is an experiment config with `runs`, `init_seed`, `batch_size`, `progress` and
+    `train_config(run)`.
+    """
+    best, summaries = None, []
+    n_train = len(data["train"]["ego"])
+    for run in range(cfg.runs):
+        ckpt = pathlib.Path(f"{ckpt_base}_run{run}").resolve()
+        fit = train_tracker(tcfg, jax.random.key(cfg.init_seed + run), data["train"],
+                            data["val"], shown, cfg.train_config(run), ckpt,
+                            progress=cfg.progress, keep=keep)
+        summaries.append({"run": run, "best_val_loss": fit.best_val, "best_step": fit.best_step,
+                          "epochs_to_converge": fit.best_step * cfg.batch_size / n_train,
+                          "steps_run": fit.steps_run, "stopped_early": fit.stopped_early,
+                          "train_wall_s": fit.wall_time})
+        if best is None or (fit.best_val or np.inf) < (best.best_val or np.inf):
+            best = fit
+    return best.params, summaries
+
+
 def predict_logits(cfg: dt.TrackerConfig, params: dict, data: dict, shown: np.ndarray,
                    batch_size: int = 16, keep: np.ndarray | None = None) -> np.ndarray:
     """Occupancy probabilities (N, T, H, W) of the filter on every sequence of `data`."""

@@ -34,7 +34,7 @@ def test_moving_sensor_smoke_writes_spec_results(tmp_path):
                     "sequence_dataset2_0.png"]
 
 
-def test_blanked_table_is_mean_of_blanked_curve(tmp_path):
+def test_non_finite_values_are_written_as_json_null(tmp_path):
     path = results.write_metrics(tmp_path, experiment="x", preset="p", seeds=[0], runtime_s=1.0,
                                  curves={"a/b": results.curve([0.5, np.nan], [0.1, 0.2],
                                                               [False, True])})
