@@ -45,8 +45,8 @@ from dtrack.warp import warp as _warp
 State = tuple  # per layer (..., H, W, C_l)
 
 __all__ = ["NAMES", "CONTEXT_NAMES", "TrackerConfig", "build", "init_params", "init_state", "step",
-           "step_logits", "run", "run_logits", "predict", "blank_inputs", "sequence_loss",
-           "count_params"]
+           "step_logits", "run", "run_logits", "run_hidden", "predict", "blank_inputs",
+           "sequence_loss", "count_params"]
 
 
 def init_params(key: jax.Array, cfg: TrackerConfig) -> dict:
@@ -171,8 +171,28 @@ def _run(cfg: TrackerConfig, params: dict, state: State, obs: jax.Array,
     return jnp.moveaxis(logits, 0, t_axis), state
 
 
+def _run_hidden(cfg: TrackerConfig, params: dict, state: State, obs: jax.Array,
+                ego: jax.Array | None, layout: jax.Array | None = None
+                ) -> tuple[jax.Array, jax.Array, State]:
+    """Like `_run`, but also returns the hidden state h_t of every step, all layers stacked
+    along channels: `(logits (..., T, H, W), hidden (..., T, H, W, sum C_l), final_state)`.
+    The semantic heads (dtrack.semantic) read it."""
+    t_axis = obs.ndim - 4
+    xs = (jnp.moveaxis(obs, t_axis, 0),
+          None if ego is None else jnp.moveaxis(ego, ego.ndim - 2, 0))
+    ctx = _cell.context(params, layout, cfg)
+
+    def body(carry, x):
+        carry, logits = _update(cfg, params, carry, x[0], x[1], ctx)
+        return carry, (logits, jnp.concatenate(carry, -1))
+
+    state, (logits, hidden) = lax.scan(body, state, xs)
+    return jnp.moveaxis(logits, 0, t_axis), jnp.moveaxis(hidden, 0, t_axis), state
+
+
 _step_jit = jax.jit(_step, static_argnums=0)
 _run_jit = jax.jit(_run, static_argnums=(0, 5))
+_run_hidden_jit = jax.jit(_run_hidden, static_argnums=0)
 
 
 # ----------------------------------------------------------------------------- public API
@@ -226,6 +246,25 @@ def run(cfg: TrackerConfig, params: dict, obs, ego=None, state: State | None = N
     Equal to calling `step` in a Python loop."""
     logits, state = run_logits(cfg, params, obs, ego, state, layout)
     return jax.nn.sigmoid(logits), state
+
+
+def run_hidden(cfg: TrackerConfig, params: dict, obs, ego=None, state: State | None = None,
+               layout=None):
+    """Filter a whole sequence like `run_logits` and also return the hidden state of every
+    step: `(logits (..., T, H, W), hidden (..., T, H, W, sum C_l), final_state)`, where
+    `hidden[..., t, :, :, :]` is the updated state h_t (all layers concatenated in layer order,
+    48 maps for 3 x 16) from which `logits[..., t, :, :]` is decoded."""
+    _check_obs(cfg, obs, time_axis=True)
+    shape = tuple(np.shape(obs))
+    lead = shape[:-4]
+    _check_ego(cfg, ego, shape[:-3])
+    if state is None:
+        state = init_state(cfg, lead)
+    _check_state(cfg, state, lead)
+    _check_layout(cfg, layout, lead)
+    ego = None if not cfg.ego_warp else jnp.asarray(ego, jnp.float32)
+    return _run_hidden_jit(cfg, params, tuple(state), jnp.asarray(obs, jnp.float32), ego,
+                           _layout(cfg, layout))
 
 
 def predict(cfg: TrackerConfig, params: dict, state: State, n_steps: int, ego=None,
