@@ -32,7 +32,7 @@ def _shade_blanked(ax, blanked: np.ndarray) -> None:
 
 
 def plot_f1_curves(path: pathlib.Path, curves: dict[str, dict], title: str,
-                   ylabel: str = "F1 (visible cells)") -> None:
+                   ylabel: str = "F1 (visible cells)", xlabel: str = "time step") -> None:
     """curves: label -> {'f1_mean', 'f1_std', 'blanked'} (the metrics.json entry)."""
     fig, ax = plt.subplots(figsize=(6, 4))
     blanked = None
@@ -48,7 +48,7 @@ def plot_f1_curves(path: pathlib.Path, curves: dict[str, dict], title: str,
         _shade_blanked(ax, blanked)
         ax.text(0.99, 0.02, "grey: input blanked", transform=ax.transAxes, ha="right",
                 fontsize=8, color="0.4")
-    ax.set_xlabel("time step")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_ylim(0, 1.02)
     ax.set_title(title)

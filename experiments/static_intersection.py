@@ -1,0 +1,417 @@
+"""Chapter 4 architecture study: the twelve trackers of Fig 4.8 trained self-supervised on the
+static-laser junction of `sims.intersection`, beside the two classical baselines (the model-free
+tracking pipeline, tuned on training sequences only, and the last observed state). Reproduces
+Fig 4.8 (a, b, c: F1 mean +-1 std over the 10 blanked steps = 1.25 s, parameter counts in the
+legends), Fig 4.9 (the output with no input at all: the learned static map) and a TP/FP/FN sequence.
+
+    python -m experiments.static_intersection            # 'quick' (~30 min alone on 2 CPU cores)
+    python -m experiments.static_intersection smoke      # seconds; used by the tests
+    python -m experiments.static_intersection paper      # thesis scale (GPU advised)
+    python -m experiments.static_intersection quick --models RNN16_encoder GRU3DilConv_16
+
+`quick` is NOT the thesis grid: 50 x 50 cells of 0.4 m (the same 20 x 20 m area at half the
+resolution), 20-frame sequences (one 10 shown / 10 blanked period), 300 training sequences and a
+few hundred Adam steps (Adagrad 0.01 at batch 1 learns far too slowly for a 2-core budget); the 16
+and 48 map counts, kernels and dilations of every named model are kept. `paper` is the thesis
+setting: 100 x 100 at 0.2 m, 40 frames (10/10 twice), 780 training sequences (65 min at 8 Hz),
+75 test sequences (10 min), Adagrad 0.01, batch 1, early stopping on the validation loss.
+
+Writes results/static_intersection/<preset>/metrics.json (SPEC section 7; curves
+`intersection/<model>`, `intersection/model_free_tracker`, `intersection/last_observed`) and the
+figures beside it. Training resumes from the orbax checkpoints under
+`checkpoints/static_intersection/<preset>/`; `trained_tracker` restores them for the semantics
+experiment.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import pathlib
+import time
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dtrack import baselines, metrics, train
+from dtrack import filter as dt
+from dtrack.configs import NAMES
+from experiments import figures, results, tracking
+from sims import intersection as si
+
+EXPERIMENT = "static_intersection"
+ARCHITECTURES = NAMES[:12]  # the Fig 4.8 models (the rest of NAMES are chapter 5's)
+PANELS = {  # thesis Fig 4.8
+    "a": ("capacity and memory unit",
+          ("RNN16_encoder", "RNN48_encoder", "RNN48", "RNN48_split", "GRU3_16_ker5")),
+    "b": ("receptive field and dilation",
+          ("GRU3_16_ker3", "GRU3_16_ker5", "GRU3_16_ker7", "GRU3DilConv_16", "GRU3DilConv_16_A")),
+    "c": ("static biases and full-state decoding",
+          ("GRU3DilConv_16", "GRU3DilConvBias_16", "GRU3DilConv_48", "GRU3DilConvBias_48")),
+}
+BASELINES = ("model_free_tracker", "last_observed")
+
+
+@dataclass(frozen=True)
+class Config:
+    preset: str = "quick"
+    """Name of the preset; results go to <out>/static_intersection/<preset>/."""
+    models: tuple[str, ...] = ARCHITECTURES
+    """Fig 4.8 architectures to train (dtrack.configs names)."""
+    runs: int = 1
+    """Independent initialisations per model; the best validation loss is evaluated."""
+    data_seed: int = 0
+    """Seed of the simulated junction (train/val/test keys never overlap)."""
+    init_seed: int = 0
+    """Run r initialises with key(init_seed + r) and shuffles with seed init_seed + r."""
+    grid_size: int = 100
+    """Grid cells per side (thesis: 100)."""
+    cell_size: float = 0.2
+    """Metres per cell (thesis: 0.2; 20 x 20 m around the sensor)."""
+    n_train: int = 780
+    """Training sequences (thesis: 65 min at 8 Hz = 31200 frames = 780 x 40)."""
+    n_val: int = 60
+    """Validation sequences for early stopping (separate simulator keys)."""
+    n_test: int = 75
+    """Test sequences (thesis: 10 min = 3000 frames = 75 x 40)."""
+    seq_len: int = 40
+    """Frames per sequence (thesis: 40, at 8 Hz)."""
+    shown: int = 10
+    """Frames shown per period (thesis: 10)."""
+    blanked: int = 10
+    """Frames blanked per period (thesis: 10 = 1.25 s)."""
+    steps: int = 100000
+    """Maximum optimiser steps per model (early stopping ends most runs sooner)."""
+    batch_size: int = 1
+    """Sequences per step (thesis: 1)."""
+    optimizer: str = "adagrad"
+    """'adagrad' (thesis), 'adam' or 'sgd'."""
+    learning_rate: float = 0.01
+    """Learning rate (thesis: Adagrad 0.01)."""
+    grad_clip: float | None = None
+    """Optional global-norm gradient clip."""
+    eval_every: int = 1000
+    """Steps between validation passes."""
+    patience: int = 10
+    """Validation passes without improvement before early stopping."""
+    ckpt_every: int = 1000
+    """Steps between orbax checkpoints."""
+    n_tune: int = 40
+    """Training sequences the model-free tracker's parameters are tuned on."""
+    static_map_steps: int = 20
+    """Fig 4.9: filter steps run on all-blanked input before showing the output."""
+    out: str = "results"
+    """Root folder of the results."""
+    ckpt_root: str = "checkpoints"
+    """Root folder of the training checkpoints (resume by rerunning the same command)."""
+    progress: bool = True
+    """Show a progress bar with loss and ETA."""
+
+    def __post_init__(self):
+        for name in ("runs", "grid_size", "n_train", "n_val", "n_test", "seq_len", "blanked",
+                     "steps", "batch_size", "n_tune", "static_map_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got "
+                                 f"{getattr(self, name)}")
+        if not 1 <= self.shown < self.seq_len:
+            raise ValueError(f"--shown must be in [1, seq_len - 1] = [1, {self.seq_len - 1}], "
+                             f"got {self.shown}")
+        if not self.cell_size > 0:
+            raise ValueError(f"--cell-size must be > 0, got {self.cell_size}")
+        if not self.blanked_mask.any():
+            raise ValueError(f"--seq-len {self.seq_len} leaves no blanked frame after "
+                             f"--shown {self.shown}")
+        unknown = set(self.models) - set(ARCHITECTURES)
+        if unknown or not self.models:
+            raise ValueError(f"--models must be a non-empty subset of the Fig 4.8 names; unknown "
+                             f"{sorted(unknown)}; known: {list(ARCHITECTURES)}")
+
+    @property
+    def out_dir(self) -> pathlib.Path:
+        return pathlib.Path(self.out) / EXPERIMENT / self.preset
+
+    @property
+    def shown_mask(self) -> np.ndarray:
+        return tracking.schedule(self.seq_len, self.shown, self.blanked)
+
+    @property
+    def blanked_mask(self) -> np.ndarray:
+        return ~self.shown_mask
+
+    @property
+    def horizon(self) -> np.ndarray:
+        """Steps since the input was last shown, (T,) int, 0 where shown (1..blanked after)."""
+        h, count = np.zeros(self.seq_len, int), 0
+        for t, shown in enumerate(self.shown_mask):
+            count = 0 if shown else count + 1
+            h[t] = count
+        return h
+
+    @property
+    def sim(self) -> si.IntersectionConfig:
+        return si.IntersectionConfig(grid_size=self.grid_size, cell_size=self.cell_size,
+                                     seq_len=self.seq_len)
+
+    def train_config(self, run: int) -> train.TrainConfig:
+        return train.TrainConfig(steps=self.steps, batch_size=self.batch_size,
+                                 optimizer=self.optimizer, learning_rate=self.learning_rate,
+                                 grad_clip=self.grad_clip, eval_every=self.eval_every,
+                                 patience=self.patience, ckpt_every=self.ckpt_every,
+                                 log_every=min(50, self.eval_every), seed=self.init_seed + run)
+
+
+PRESETS = {
+    "smoke": ("Seconds: a 24 x 24 grid of 0.8 m, 8-frame sequences, two models, a few steps.",
+              Config(preset="smoke", models=("RNN16_encoder", "GRU3DilConvBias_16"),
+                     grid_size=24, cell_size=0.8, n_train=6, n_val=2, n_test=4, seq_len=8,
+                     shown=4, blanked=4, steps=4, batch_size=2, optimizer="adam",
+                     learning_rate=3e-3, eval_every=2, ckpt_every=2, n_tune=2,
+                     static_map_steps=3, progress=False)),
+    "quick": ("Default, ~30 min alone on 2 CPU cores: 50 x 50 cells of 0.4 m (the thesis area at "
+              "half resolution), one 10/10 period, 300 training sequences, Adam.",
+              Config(preset="quick", grid_size=50, cell_size=0.4, n_train=300, n_val=16,
+                     n_test=100, seq_len=20, steps=200, batch_size=2, optimizer="adam",
+                     learning_rate=3e-3, grad_clip=1.0, eval_every=50, patience=3,
+                     ckpt_every=50, n_tune=40)),
+    "paper": ("Thesis scale: 100 x 100 at 0.2 m, 40 frames (10/10 twice), 65 min train / 10 min "
+              "test at 8 Hz, Adagrad 0.01, batch 1, early stopping.",
+              Config(preset="paper")),
+}
+
+
+# ----------------------------------------------------------------------------- data
+def _materialise(cfg: Config, keys: jax.Array, chunk: int) -> dict[str, np.ndarray]:
+    """Simulated sequences as compact host arrays in the `experiments.tracking` layout
+    (`visibility`, `occupancy` uint8, `ego` zeros: the sensor is static) plus the labels
+    `unoccluded`, `dynamic` (uint8) and `classes` (int8, sims.intersection codes). Every call
+    samples `chunk` keys (the last chunk padded), so the simulator compiles once."""
+    parts: dict[str, list] = {}
+    n = keys.shape[0]
+    for start in range(0, n, chunk):
+        part = keys[start:start + chunk]
+        padded = jnp.concatenate([part, jnp.repeat(part[-1:], chunk - part.shape[0], 0)])
+        seq = si.sample_batch(padded, cfg.sim, si.IntersectionParams())
+        fields = {"visibility": seq.visible, "occupancy": seq.occupied,
+                  "unoccluded": seq.target, "dynamic": seq.dynamic, "classes": seq.classes}
+        for name, value in fields.items():
+            dtype = np.int8 if name == "classes" else np.uint8
+            parts.setdefault(name, []).append(np.asarray(value[:part.shape[0]]).astype(dtype))
+    data = {k: np.concatenate(v) for k, v in parts.items()}
+    data["ego"] = np.zeros((*data["visibility"].shape[:2], 3), np.float32)
+    return data
+
+
+@functools.lru_cache(maxsize=2)
+def make_datasets(cfg: Config) -> dict[str, dict]:
+    """Train / val / test splits of the junction (cached per config)."""
+    chunk = min(32, max(cfg.n_train, cfg.n_val, cfg.n_test))
+    return {split: _materialise(cfg, si.dataset_keys(cfg.data_seed, split, n), chunk)
+            for split, n in (("train", cfg.n_train), ("val", cfg.n_val), ("test", cfg.n_test))}
+
+
+def base_rate(data: dict) -> float:
+    """Fraction of visible cells that are occupied (initialises the decoder bias)."""
+    return float(data["occupancy"].sum() / max(data["visibility"].sum(), 1))
+
+
+def tracker_config(cfg: Config, name: str, prior: float = 0.02) -> dt.TrackerConfig:
+    return dt.build(name, grid_shape=(cfg.grid_size, cfg.grid_size), cell_size=cfg.cell_size,
+                    prior_occupancy=round(prior, 4))
+
+
+def _ckpt_base(cfg: Config, name: str) -> pathlib.Path:
+    return pathlib.Path(cfg.ckpt_root) / EXPERIMENT / cfg.preset / name
+
+
+def trained_tracker(cfg: Config, name: str) -> tuple[dt.TrackerConfig, dict, list[dict]]:
+    """The trained tracker `name` of preset `cfg`: restored from its checkpoints, trained (and
+    checkpointed) if absent. Returns `(tracker config, params, per-run training summaries)`."""
+    data = make_datasets(cfg)
+    tcfg = tracker_config(cfg, name, base_rate(data["train"]))
+    params, runs = tracking.train_and_select(cfg, tcfg, data, cfg.shown_mask,
+                                             _ckpt_base(cfg, name))
+    return tcfg, params, runs
+
+
+# ----------------------------------------------------------------------------- evaluation
+def observations(data: dict, shown: np.ndarray) -> np.ndarray:
+    """Tracker inputs `(N, T, H, W, 2)` float32, all zeros where the input is blanked."""
+    obs = np.stack([data["visibility"], data["occupancy"]], -1).astype(np.float32)
+    return obs * shown[None, :, None, None, None]
+
+
+def f1_of(prob: np.ndarray, data: dict) -> np.ndarray:
+    return tracking.f1_per_frame(prob, data)
+
+
+def tune_model_free(cfg: Config, train_data: dict) -> tuple[baselines.TrackerParams, dict]:
+    """Pick the model-free tracker's parameters by blanked-step F1 on `n_tune` TRAINING
+    sequences; lengths scale with the cell size (defaults are for 0.2 m cells)."""
+    scale = 0.2 / cfg.cell_size
+    n = min(cfg.n_tune, len(train_data["ego"]))
+    sub = {k: v[:n] for k, v in train_data.items()}
+    grid = baselines.param_grid(
+        baselines.TrackerParams(process_noise=5.0 * scale),
+        gate=[4.0 * scale, 8.0 * scale], cluster_radius=[0, 1], delete_misses=[3, 6])
+    best, scores = baselines.tune(observations(sub, cfg.shown_mask), sub["occupancy"],
+                                  sub["visibility"], grid, frames=cfg.blanked_mask,
+                                  return_scores=True)
+    tried = [{**{k: getattr(c, k) for k in ("gate", "cluster_radius", "delete_misses")},
+              "blanked_mean_f1": float(s)} for c, s in zip(grid, scores)]
+    return best, {"chosen": dataclasses.asdict(best), "candidates": tried,
+                  "tuned_on": f"{n} training sequences"}
+
+
+def run_baselines(cfg: Config, data: dict) -> tuple[dict, dict]:
+    """Probabilities `(N, T, H, W)` of both baselines on the test split, and tuning info."""
+    params, info = tune_model_free(cfg, data["train"])
+    obs = observations(data["test"], cfg.shown_mask)
+    t0 = time.perf_counter()
+    tracked = np.stack([baselines.track(o, params) for o in obs])
+    info["test_s_per_sequence"] = (time.perf_counter() - t0) / len(obs)
+    last = np.stack([baselines.last_observed(o) for o in obs])
+    return {"model_free_tracker": tracked, "last_observed": last}, info
+
+
+def static_map(tcfg: dt.TrackerConfig, params: dict, steps: int) -> np.ndarray:
+    """Fig 4.9: occupancy probabilities `(H, W)` after `steps` updates with no input at all."""
+    obs = jnp.zeros((steps, *tcfg.grid_shape, 2), jnp.float32)
+    probs, _ = dt.run(tcfg, params, obs)
+    return np.asarray(probs[-1])
+
+
+def filter_timing(tcfg: dt.TrackerConfig, params: dict, horizon: int) -> dict:
+    """Wall time of one filter step and of a `horizon`-step blanked prediction (thesis: 4 ms and
+    130 ms for 3 s on a GTX Titan)."""
+    state = dt.init_state(tcfg)
+    obs = jnp.zeros((*tcfg.grid_shape, 2), jnp.float32)
+    step = jax.jit(lambda s: dt.step(tcfg, params, s, obs)[1])
+    pred = jax.jit(lambda s: dt.predict(tcfg, params, s, horizon))
+    return {"step_ms": 1e3 * tracking.timed(step, state),
+            f"predict_{horizon}_steps_ms": 1e3 * tracking.timed(pred, state)}
+
+
+# ----------------------------------------------------------------------------- main
+def main(cfg: Config) -> dict:
+    t0 = time.perf_counter()
+    out = cfg.out_dir
+    out.mkdir(parents=True, exist_ok=True)
+    data = make_datasets(cfg)
+    test, blanked = data["test"], cfg.blanked_mask
+    curves, probs, f1s = {}, {}, {}
+    tables = {"blanked_mean_f1": {}, "shown_mean_f1": {}, "params": {}, "epochs_to_converge": {},
+              "train_wall_s": {}, "timing_ms": {}, "f1_by_horizon": {}}
+    training, trained = {}, {}
+    for name in cfg.models:
+        tcfg, params, runs = trained_tracker(cfg, name)
+        trained[name] = (tcfg, params)
+        probs[name] = tracking.predict_logits(tcfg, params, test, cfg.shown_mask)
+        f1s[name] = f1_of(probs[name], test)
+        best = min(runs, key=lambda r: r["best_val_loss"] if r["best_val_loss"] == r[
+            "best_val_loss"] else np.inf)
+        tables["params"][name] = dt.count_params(params)
+        tables["epochs_to_converge"][name] = best["epochs_to_converge"]
+        tables["train_wall_s"][name] = sum(r["train_wall_s"] for r in runs)
+        tables["timing_ms"][name] = filter_timing(tcfg, params, cfg.blanked)
+        training[name] = runs
+    t_base = time.perf_counter()
+    base_probs, tuning = run_baselines(cfg, data)
+    tuning["wall_s"] = time.perf_counter() - t_base
+    for name, p in base_probs.items():
+        probs[name], f1s[name] = p, f1_of(p, test)
+    for name, f1 in f1s.items():
+        mean, std = metrics.f1_curve(f1)
+        curves[f"intersection/{name}"] = results.curve(mean, std, blanked)
+        tables["blanked_mean_f1"][name] = float(f1[:, blanked].mean())
+        tables["shown_mean_f1"][name] = float(f1[:, ~blanked].mean())
+        tables["f1_by_horizon"][name] = horizon_means(cfg, f1)
+    tables["beats_model_free_beyond_step_1"] = beats_baseline(cfg, tables["f1_by_horizon"])
+    _figures(cfg, out, curves, tables, trained, test, probs, data["train"])
+    runtime = time.perf_counter() - t0
+    seeds = [cfg.data_seed, *range(cfg.init_seed, cfg.init_seed + cfg.runs)]
+    path = results.write_metrics(
+        out, experiment=EXPERIMENT, preset=cfg.preset, seeds=seeds, runtime_s=runtime,
+        curves=curves, tables=tables, config=cfg,
+        extra={"training": training, "model_free_tuning": tuning,
+               "grid": f"{cfg.grid_size} x {cfg.grid_size} cells of {cfg.cell_size} m"
+                       + (" (thesis: 100 x 100 of 0.2 m)" if cfg.grid_size != 100 else ""),
+               "f1_convention": "per frame, visible cells, vs observed occupancy; frames "
+                                "without occupied cells score 0; f1_by_horizon[k] = mean over "
+                                "blanked frames k steps after the last shown one"})
+    print(json.dumps({k: tables[k] for k in ("blanked_mean_f1", "params")}, indent=1))
+    print(f"metrics: {path}\nfigures: {sorted(str(p) for p in out.glob('*.png'))}")
+    return json.loads(path.read_text())
+
+
+def horizon_means(cfg: Config, f1: np.ndarray) -> list[float]:
+    """Mean F1 `(blanked,)` at prediction horizons 1..blanked (pooled over periods)."""
+    h = cfg.horizon
+    return [float(f1[:, h == k].mean()) for k in range(1, cfg.blanked + 1)]
+
+
+def beats_baseline(cfg: Config, by_horizon: dict, baseline: str = "model_free_tracker") -> dict:
+    """Per model: does it beat `baseline` at every horizon beyond the first step?"""
+    ref = np.asarray(by_horizon[baseline])
+    return {m: bool(np.all(np.asarray(v)[1:] > ref[1:])) for m, v in by_horizon.items()
+            if m not in BASELINES}
+
+
+def _figures(cfg, out, curves, tables, trained, test, probs, train_data) -> None:
+    for panel, (title, models) in PANELS.items():
+        chosen = [m for m in models if m in cfg.models]
+        if not chosen:
+            continue
+        shown = {f"{m} ({tables['params'][m]:,} p.)": curves[f"intersection/{m}"]
+                 for m in chosen}
+        shown.update({b.replace("_", " "): curves[f"intersection/{b}"] for b in BASELINES})
+        figures.plot_f1_curves(out / f"fig4_8{panel}.png", _blanked_only(cfg, shown),
+                               f"Fig 4.8({panel}): {title}", xlabel="blanked step (1/8 s)")
+    _plot_static_maps(cfg, out, trained, train_data)
+    vis = test["visibility"][0].astype(np.float32)
+    occ = test["occupancy"][0].astype(np.float32)
+    names = [m for m in ("GRU3DilConvBias_48", "GRU3DilConv_16", "RNN16_encoder")
+             if m in probs][:2] or list(cfg.models)[:1]
+    outcomes = {m: np.asarray(metrics.tp_fp_fn_image(probs[m][0], occ, vis))
+                for m in [*names, "model_free_tracker"]}
+    figures.plot_sequence(out / "sequence_test_0.png", visibility=vis, occupancy=occ,
+                          shown=cfg.shown_mask, outcomes=outcomes, ego=test["ego"][0],
+                          title="junction, test sequence 0: input, then TP/FP/FN per model")
+
+
+def _blanked_only(cfg: Config, curves: dict) -> dict:
+    """The curves on the first blanked period only (steps 1..blanked, Fig 4.8's x axis)."""
+    idx = np.flatnonzero(cfg.blanked_mask)[:cfg.blanked]
+    return {k: {f: [c[f][i] for i in idx] for f in ("f1_mean", "f1_std")} | {
+        "blanked": [False] * len(idx)} for k, c in curves.items()}
+
+
+def _plot_static_maps(cfg, out, trained, train_data) -> None:
+    """Fig 4.9: log occupancy probability with no input, a static-bias model beside one
+    without, and the time-averaged true occupancy of the training scenes for reference."""
+    import matplotlib.pyplot as plt
+
+    pick = [m for m in ("GRU3DilConvBias_48", "GRU3DilConvBias_16") if m in trained][:1]
+    pick += [m for m in ("GRU3DilConv_48", "GRU3DilConv_16", *cfg.models)
+             if m in trained and m not in pick][:1]
+    maps = {m: static_map(*trained[m], cfg.static_map_steps) for m in pick}
+    mean_truth = train_data["unoccluded"].mean(axis=(0, 1))
+    fig, axes = plt.subplots(1, len(maps) + 1, figsize=(3.6 * (len(maps) + 1), 3.6))
+    im = axes[0].imshow(np.log(np.clip(mean_truth, 1e-4, 1)), vmin=np.log(1e-4), vmax=0)
+    axes[0].set_title("training scenes: log mean\ntrue occupancy", fontsize=9)
+    for ax, (m, p) in zip(axes[1:], maps.items()):
+        ax.imshow(np.log(np.clip(p, 1e-4, 1)), vmin=np.log(1e-4), vmax=0)
+        ax.set_title(f"{m}: log p(occupied)\nafter {cfg.static_map_steps} steps, no input",
+                     fontsize=9)
+    for ax in axes:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.colorbar(im, ax=list(axes), shrink=0.8, label="log probability")
+    fig.suptitle("Fig 4.9: the network's output with no input (learned static map)", fontsize=10)
+    fig.savefig(out / "fig4_9_static_map.png", dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main(results.preset_cli(PRESETS, "quick", __doc__))

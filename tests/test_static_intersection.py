@@ -1,0 +1,88 @@
+"""Smoke run of the chapter 4 architecture study CLI (experiments.static_intersection): the SPEC
+section 7 results format, curve lengths and blanked flags, baselines, and CLI validation."""
+import dataclasses
+import json
+import re
+
+import numpy as np
+import pytest
+
+from dtrack import filter as dt
+from experiments import results
+from experiments import static_intersection as si_exp
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    root = tmp_path_factory.mktemp("si")
+    _, cfg = si_exp.PRESETS["smoke"]
+    cfg = dataclasses.replace(cfg, out=str(root / "r"), ckpt_root=str(root / "c"))
+    return cfg, si_exp.main(cfg), root
+
+
+def test_smoke_writes_spec_results(smoke):
+    cfg, record, root = smoke
+    on_disk = json.loads((root / "r/static_intersection/smoke/metrics.json").read_text())
+    assert on_disk == record
+    for key in ("experiment", "preset", "command", "seeds", "runtime_s", "package_version",
+                "curves", "tables"):
+        assert key in record
+    assert record["experiment"] == "static_intersection" and record["preset"] == "smoke"
+    names = {f"intersection/{m}" for m in (*cfg.models, "model_free_tracker", "last_observed")}
+    assert set(record["curves"]) == names
+    blanked = [bool(b) for b in cfg.blanked_mask]
+    assert blanked == [t >= cfg.shown for t in range(cfg.seq_len)]
+    for c in record["curves"].values():
+        assert len(c["f1_mean"]) == len(c["f1_std"]) == len(c["blanked"]) == cfg.seq_len
+        assert c["blanked"] == blanked
+        assert all(v is not None and 0.0 <= v <= 1.0 for v in c["f1_mean"])
+        assert all(v is not None and np.isfinite(v) for v in c["f1_std"])
+    tables = record["tables"]
+    for name, c in record["curves"].items():
+        model = name.split("/")[1]
+        mean_blanked = np.mean([v for v, b in zip(c["f1_mean"], c["blanked"]) if b])
+        assert tables["blanked_mean_f1"][model] == pytest.approx(mean_blanked, abs=1e-6)
+        assert len(tables["f1_by_horizon"][model]) == cfg.blanked
+    for m in cfg.models:
+        assert tables["params"][m] > 0 and np.isfinite(tables["epochs_to_converge"][m])
+        assert tables["timing_ms"][m]["step_ms"] > 0
+    assert set(tables["beats_model_free_beyond_step_1"]) == set(cfg.models)
+    assert record["model_free_tuning"]["tuned_on"].endswith("training sequences")
+
+
+def test_smoke_figures_and_restore(smoke):
+    cfg, record, root = smoke
+    pngs = sorted(p.name for p in (root / "r/static_intersection/smoke").glob("*.png"))
+    assert pngs == ["fig4_8a.png", "fig4_8c.png", "fig4_9_static_map.png",
+                    "sequence_test_0.png"]
+    # Restoring the trained tracker from the checkpoints gives the same test predictions.
+    tcfg, params, runs = si_exp.trained_tracker(cfg, "RNN16_encoder")
+    assert runs[0]["steps_run"] == cfg.steps and tcfg.grid_shape == (cfg.grid_size,) * 2
+    assert dt.count_params(params) == record["tables"]["params"]["RNN16_encoder"]
+
+
+def test_horizon_and_schedule():
+    _, cfg = si_exp.PRESETS["paper"]
+    assert cfg.seq_len == 40 and cfg.shown_mask.sum() == 20
+    assert list(cfg.horizon[:21]) == [0] * 10 + list(range(1, 11)) + [0]
+    f1 = np.tile(np.arange(40, dtype=float), (3, 1))
+    assert si_exp.horizon_means(cfg, f1)[0] == pytest.approx((10 + 30) / 2)
+
+
+@pytest.mark.parametrize("args,match", [
+    (["smoke", "--steps", "0"], "--steps must be >= 1, got 0"),
+    (["smoke", "--shown", "30"], r"--shown must be in \[1, seq_len - 1\]"),
+    (["smoke", "--cell-size", "0"], "--cell-size must be > 0"),
+    (["smoke", "--models", "GRU3_VO"], "--models must be a non-empty subset"),
+])
+def test_cli_rejects_bad_values(args, match, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        results.preset_cli(si_exp.PRESETS, "quick", "doc", args=args)
+    assert exit_info.value.code == 2
+    err = " ".join(capsys.readouterr().err.replace("│", " ").split())
+    assert re.search(match, err), err
+
+
+def test_cli_default_preset_is_quick():
+    cfg = results.preset_cli(si_exp.PRESETS, "quick", "doc", args=["--steps", "7"])
+    assert cfg.preset == "quick" and cfg.steps == 7 and cfg.grid_size == 50
