@@ -6,7 +6,13 @@ biases (Dynamic Biases) or the per-pixel kernels of the candidate update (Dynami
     Dynamic Biases:  [b_f, b_r, b_h]_l = head_l(features)        # (..., H, W, 3 C_l)
     Dynamic Kernels: K_l = head_l(features)                      # (..., H, W, k_l^2, C_l)
 
-Each head is a 1x1 convolution. The layout is constant over a sequence (static sensor), so the
+Each head is a 1x1 convolution. Design note (Dynamic Kernels start): the thesis starts the dynamic
+filter weights at 1/50 of the other weights' scale. Started so, with zero head biases, every
+generated kernel is ~0; the candidate state is the model's only path from the input to the state,
+so the filter starts blind and (measured) learned nothing in 250 Adam steps (F1 0.03 even on shown
+frames). The kernel heads' biases therefore start as an ordinary Glorot-scaled 5x5 kernel per map
+(the kernel every pixel shares, learned like any weight), and the layout-dependent part, the
+heads' 1x1 weights, starts at 1/50 scale: K_ij = K_shared + dK(layout_ij). The layout is constant over a sequence (static sensor), so the
 context is computed once per sequence, outside the filter's `lax.scan`, and closed over.
 """
 from __future__ import annotations
@@ -36,18 +42,31 @@ def head_channels(cfg: TrackerConfig) -> tuple[int, ...]:
 
 def init_layout_net(key: jax.Array, cfg: TrackerConfig) -> Params:
     """Trunk convolutions `(k, k, F_in, F)` with zero biases, and one 1x1 head per layer. The
-    Dynamic Kernels heads start at `cfg.dynamic_init_scale` (1/50) of the Glorot scale that every
-    other weight of the tracker uses, so the generated kernels start that much smaller."""
+    Dynamic Kernels heads' weights start at `cfg.dynamic_init_scale` (1/50) of the Glorot scale
+    that every other weight of the tracker uses, so the layout-dependent part of the kernels
+    starts that much smaller; their biases start as one shared Glorot kernel per map."""
     keys = jax.random.split(key, cfg.layout_depth + len(cfg.layers))
     f, k = cfg.layout_features, cfg.layout_kernel
     trunk, cin = [], cfg.layout_channels
     for d in range(cfg.layout_depth):
         trunk.append({"w": _glorot(keys[d], k, cin, f), "b": jnp.zeros((f,), jnp.float32)})
         cin = f
-    scale = cfg.dynamic_init_scale if cfg.dynamic == "kernels" else 1.0
-    heads = [{"w": _glorot(kh, 1, cin, c, scale), "b": jnp.zeros((c,), jnp.float32)}
-             for kh, c in zip(keys[cfg.layout_depth:], head_channels(cfg))]
+    heads = []
+    for kh, c, spec in zip(keys[cfg.layout_depth:], head_channels(cfg), cfg.layers):
+        kw, kb = jax.random.split(kh)
+        if cfg.dynamic == "kernels":  # shared kernel in the bias, layout part at 1/50 (see top)
+            heads.append({"w": _glorot(kw, 1, cin, c, cfg.dynamic_init_scale),
+                          "b": _shared_kernels(kb, spec.kernel, spec.features)})
+        else:
+            heads.append({"w": _glorot(kw, 1, cin, c), "b": jnp.zeros((c,), jnp.float32)})
     return {"trunk": trunk, "heads": heads}
+
+
+def _shared_kernels(key: jax.Array, k: int, c: int) -> jax.Array:
+    """`(k * k * c,)` one Glorot-uniform k x k kernel per map (fan in = fan out = k^2), laid out
+    as the heads' output `(k^2, c)` flattened."""
+    lim = math.sqrt(6.0 / (2 * k * k))
+    return jax.random.uniform(key, (k * k * c,), jnp.float32, -lim, lim)
 
 
 def layout_context(params: Params, layout: jax.Array, cfg: TrackerConfig) -> tuple[dict, ...]:

@@ -62,6 +62,18 @@ def test_dynamic_kernel_heads_start_at_one_fiftieth():
     assert ratio == pytest.approx(glorot / 50, rel=0.1)
 
 
+def test_dynamic_kernels_start_from_a_shared_glorot_kernel():
+    """The generated kernels start as one shared 5x5 kernel per map (the heads' biases, Glorot
+    scale) plus a layout-dependent part ~1/50 as large, so the candidate state is not blind."""
+    from dtrack.layout_net import layout_context
+    cfg, p = _setup("DynamicKernels")
+    kernels = layout_context(p["layout_net"], _layout(0), cfg)[0]["kernels"]  # (H, W, 25, 9)
+    shared = p["layout_net"]["heads"][0]["b"].reshape(25, 9)
+    assert float(jnp.std(shared)) == pytest.approx(np.sqrt(6 / 50) / np.sqrt(3), rel=0.15)
+    varying = kernels - shared
+    assert 0 < float(jnp.std(varying)) < float(jnp.std(shared)) / 20
+
+
 def test_scan_equals_step_loop_and_layout_matters():
     cfg, params = _setup("DynamicKernels")
     obs = jnp.stack([_obs(jax.random.fold_in(jax.random.key(3), t), ()) for t in range(4)])
