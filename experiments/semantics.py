@@ -1,0 +1,455 @@
+"""Scene semantics by inductive transfer (thesis 4.3 and 5.5): small decoders on the hidden state of
+trackers pre-trained for tracking, trained on a small labelled subset with the tracker frozen.
+Reproduces Table 4.1 (per-class and global IoU of a 7x7 softmax head on GRU3DilConvBias_48,
+GRU3DilConv_48, GRU3DilConvBias_16, and GRU3DilConvBias_48 trained from scratch on the labels),
+the binary static/dynamic F1 of 4.3.5, Fig 4.14 (row- and column-normalised confusion matrices),
+Fig 4.12 (a coloured example sequence) and Fig 5.27 (two-layer static/dynamic decoder on the
+frozen GRU3_VO tracker of the moving-sensor Dataset 2: F1 mean +-1 std over the 20 steps).
+
+    python -m experiments.semantics             # 'quick' (~10-15 min on 2 CPU cores, after
+                                                #  python -m experiments.static_intersection)
+    python -m experiments.semantics smoke       # seconds; used by the tests
+    python -m experiments.semantics paper
+
+The trackers are restored from the checkpoints of `experiments.static_intersection` (preset
+`--trackers`) and `experiments.moving_sensor` (preset `--ms-preset`), and trained there first if
+they are missing. `quick` therefore works on the quick junction grid (50 x 50 cells of 0.4 m, not
+the thesis's 100 x 100 of 0.2 m) with the thesis's label budget: 1000 labelled training scans
+(50 sequences x 20 frames) and 400 test scans (20 x 20).
+
+Labels: the junction's per-cell classes on the observed occupied cells (static obstacle = the
+thesis's "background", pedestrian, cyclist, vehicle); a return whose cell holds no labelled object
+(a boundary cell, see sims.intersection) is left out. Binary: moving agents are DYNAMIC, everything
+else, temporarily stopped agents included, STATIC. Writes results/semantics/<preset>/metrics.json
+(SPEC 7: table `iou`, curve `dataset2/GRU3_VO_semantic`) and the figures beside it.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import pathlib
+import time
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dtrack import filter as dt
+from dtrack import metrics, semantic, train
+from experiments import figures, moving_sensor, results, tracking
+from experiments import static_intersection as si_exp
+from sims import moving_sensor as msim
+
+EXPERIMENT = "semantics"
+PRETRAINED = ("GRU3DilConvBias_48", "GRU3DilConv_48", "GRU3DilConvBias_16")
+SCRATCH = "GRU3DilConvBias_48"  # the no-pre-training row of Table 4.1
+BINARY = ("GRU3DilConvBias_48", "GRU3DilConv_48")  # thesis 4.3.5
+CLASS_COLOURS = ["#7f7f7f", "#2ca02c", "#ff7f0e", "#1f77b4"]  # background, ped., cyc., vehicle
+
+
+@dataclass(frozen=True)
+class Config:
+    preset: str = "quick"
+    """Name of the preset; results go to <out>/semantics/<preset>/."""
+    trackers: str = "quick"
+    """experiments.static_intersection preset whose trained trackers are used."""
+    ms_preset: str = "quick"
+    """experiments.moving_sensor preset whose Dataset 2 GRU3_VO tracker is used (5.5)."""
+    n_label_train: int = 50
+    """Labelled training sequences, from the tracker's training split (scans = x seq_len)."""
+    n_label_val: int = 16
+    """Labelled validation sequences (early stopping), from the tracker's validation split."""
+    n_label_test: int = 20
+    """Labelled test sequences, from the tracker's test split."""
+    steps: int = 400
+    """Maximum optimiser steps per head (the no-pre-training network gets the same)."""
+    batch_size: int = 2
+    """Sequences per step."""
+    optimizer: str = "adam"
+    """'adagrad' (thesis), 'adam' or 'sgd'."""
+    learning_rate: float = 3e-3
+    """Learning rate (thesis: Adagrad 0.01)."""
+    grad_clip: float | None = 1.0
+    """Optional global-norm gradient clip."""
+    eval_every: int = 50
+    """Steps between validation passes."""
+    patience: int = 4
+    """Validation passes without improvement before early stopping."""
+    ms_n_train: int = 200
+    """5.5: Dataset 2 training sequences for the decoder (from moving_sensor's training split)."""
+    ms_n_val: int = 40
+    """5.5: validation sequences (moving_sensor's validation split)."""
+    ms_n_test: int = 100
+    """5.5: test sequences (moving_sensor's test split)."""
+    ms_steps: int = 400
+    """5.5: maximum optimiser steps of the decoder."""
+    ms_batch_size: int = 4
+    """5.5: sequences per step."""
+    out: str = "results"
+    """Root folder of the results."""
+    ckpt_root: str = "checkpoints"
+    """Root folder of the checkpoints (trackers are read from their experiments' folders)."""
+    progress: bool = True
+    """Show progress bars."""
+
+    def __post_init__(self):
+        for name in ("n_label_train", "n_label_val", "n_label_test", "steps", "batch_size",
+                     "eval_every", "patience", "ms_n_train", "ms_n_val", "ms_n_test",
+                     "ms_steps", "ms_batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got "
+                                 f"{getattr(self, name)}")
+        for flag, name, presets in (("--trackers", self.trackers, si_exp.PRESETS),
+                                    ("--ms-preset", self.ms_preset, moving_sensor.PRESETS)):
+            if name not in presets:
+                raise ValueError(f"{flag} must be one of {sorted(presets)}, got {name!r}")
+        si, ms = si_exp.PRESETS[self.trackers][1], moving_sensor.PRESETS[self.ms_preset][1]
+        limits = (("n_label_train", si.n_train), ("n_label_val", si.n_val),
+                  ("n_label_test", si.n_test), ("ms_n_train", ms.n_train),
+                  ("ms_n_val", ms.n_val), ("ms_n_test", ms.n_test))
+        for name, limit in limits:
+            if getattr(self, name) > limit:
+                raise ValueError(f"--{name.replace('_', '-')} must be <= {limit} (the split of "
+                                 f"the tracker presets), got {getattr(self, name)}")
+
+    @property
+    def out_dir(self) -> pathlib.Path:
+        return pathlib.Path(self.out) / EXPERIMENT / self.preset
+
+    @property
+    def si(self) -> si_exp.Config:
+        return dataclasses.replace(si_exp.PRESETS[self.trackers][1], out=self.out,
+                                   ckpt_root=self.ckpt_root, progress=self.progress)
+
+    @property
+    def ms(self) -> moving_sensor.Config:
+        return dataclasses.replace(moving_sensor.PRESETS[self.ms_preset][1], out=self.out,
+                                   ckpt_root=self.ckpt_root, progress=self.progress)
+
+    def train_config(self, steps: int, batch_size: int) -> train.TrainConfig:
+        return train.TrainConfig(steps=steps, batch_size=batch_size, optimizer=self.optimizer,
+                                 learning_rate=self.learning_rate, grad_clip=self.grad_clip,
+                                 eval_every=self.eval_every, patience=self.patience,
+                                 ckpt_every=self.eval_every, log_every=min(50, self.eval_every))
+
+
+PRESETS = {
+    "smoke": ("Seconds: the smoke trackers, a few sequences and steps.",
+              Config(preset="smoke", trackers="smoke", ms_preset="smoke", n_label_train=4,
+                     n_label_val=2, n_label_test=2, steps=3, eval_every=2, ms_n_train=4,
+                     ms_n_val=2, ms_n_test=3, ms_steps=3, ms_batch_size=2, progress=False)),
+    "quick": ("Default, ~10-15 min on 2 CPU cores: quick trackers, 1000 / 400 labelled scans, "
+              "Adam.", Config(preset="quick")),
+    "paper": ("Thesis scale: 1000 / 400 labelled scans of 40 frames, Adagrad 0.01, batch 1; 5.5 "
+              "on 800 / 200 Dataset 2 sequences.",
+              Config(preset="paper", trackers="paper", ms_preset="paper", n_label_train=25,
+                     n_label_val=10, n_label_test=10, steps=100000, batch_size=1,
+                     optimizer="adagrad", learning_rate=0.01, grad_clip=None, eval_every=1000,
+                     patience=10, ms_n_train=800, ms_n_val=100, ms_n_test=200,
+                     ms_steps=160000, ms_batch_size=1)),
+}
+
+
+# ----------------------------------------------------------------------------- data
+def subset(data: dict, n: int) -> dict:
+    return {k: v[:n] for k, v in data.items()}
+
+
+def class_labels(data: dict) -> tuple[np.ndarray, np.ndarray]:
+    """semantic.py classes `(N, T, H, W)` int32 (junction class - 1) and the labelled cells:
+    observed returns on a labelled object."""
+    classes = data["classes"].astype(np.int32)
+    labelled = (data["occupancy"] > 0) & (classes > 0)
+    return np.where(labelled, classes - 1, 0), labelled.astype(np.uint8)
+
+
+def _chunks(n: int, chunk: int):
+    """Index arrays of `chunk` sequences covering 0..n-1 (the last one padded by repeating its
+    last index, so every call has one shape) and how many of each are real."""
+    for start in range(0, n, chunk):
+        idx = np.arange(start, min(start + chunk, n))
+        yield np.concatenate([idx, np.full(chunk - len(idx), idx[-1])]), len(idx)
+
+
+_tracker_outputs = jax.jit(semantic.tracker_outputs, static_argnums=0)
+
+
+def hidden_states(tcfg: dt.TrackerConfig, tracker: dict, data: dict, shown: np.ndarray,
+                  chunk: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """The frozen tracker's occupancy logits `(N, T, H, W)` float32 and hidden states
+    `(N, T, H, W, C)` float16 on the tracking schedule, computed once for all head steps."""
+    logits, hidden = [], []
+    for idx, real in _chunks(len(data["ego"]), chunk):
+        occ, h = _tracker_outputs(tcfg, tracker, tracking.batch_of(data, idx, shown))
+        logits.append(np.asarray(occ)[:real])
+        hidden.append(np.asarray(h, np.float16)[:real])
+    return np.concatenate(logits), np.concatenate(hidden)
+
+
+def batches(splits: dict, shown: np.ndarray, cached: dict | None):
+    """`make_batch(split, idx)` for `semantic.train_head`; `splits[s]` holds the tracking arrays
+    plus `labels` (and `label_mask`); `cached[s]` = (logits, hidden) of a frozen tracker."""
+    def make_batch(split, idx):
+        d = splits[split]
+        batch = {**tracking.batch_of(d, idx, shown), "labels": d["labels"][idx]}
+        if "label_mask" in d:
+            batch["label_mask"] = d["label_mask"][idx].astype(np.float32)
+        if cached is not None:
+            batch["occupancy_logits"] = cached[split][0][idx]
+            batch["hidden"] = cached[split][1][idx].astype(np.float32)
+        return batch
+    return make_batch
+
+
+def predict_all(tcfg, head, params, split: dict, shown, chunk: int = 4) -> dict[str, np.ndarray]:
+    """`semantic.predict` over every sequence of `split`, as host arrays."""
+    out: dict[str, list] = {}
+    for idx, real in _chunks(len(split["ego"]), chunk):
+        batch = batches({"test": split}, shown, None)("test", idx)
+        for k, v in semantic.predict(tcfg, head, params, batch).items():
+            out.setdefault(k, []).append(np.asarray(v)[:real])
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+# ----------------------------------------------------------------------------- chapter 4.3
+@functools.lru_cache(maxsize=None)
+def pretrained_tracker(si_cfg: si_exp.Config, name: str) -> tuple[dt.TrackerConfig, dict]:
+    """The static_intersection tracker `name` (restored, or trained if absent), once per run."""
+    tcfg, params, _ = si_exp.trained_tracker(si_cfg, name)
+    return tcfg, params
+
+
+def junction_splits(cfg: Config, binary: bool) -> dict[str, dict]:
+    data = si_exp.make_datasets(cfg.si)
+    sizes = {"train": cfg.n_label_train, "val": cfg.n_label_val, "test": cfg.n_label_test}
+    splits = {}
+    for split, n in sizes.items():
+        d = subset(data[split], n)
+        labels, labelled = class_labels(d)
+        if binary:
+            labels = d["dynamic"].astype(np.int32)
+        splits[split] = {**d, "labels": labels, "label_mask": labelled}
+    return splits
+
+
+def fit_head(cfg: Config, name: str, tcfg, tracker, head, splits, shown, *, weights=None,
+             pretrained: bool = True, steps: int | None = None, batch_size: int | None = None):
+    """Train one head (frozen pre-trained tracker, or the whole network from scratch)."""
+    cached = ({s: hidden_states(tcfg, tracker, splits[s], shown) for s in ("train", "val")}
+              if pretrained else None)
+    tc = cfg.train_config(steps or cfg.steps, batch_size or cfg.batch_size)
+    ckpt = (pathlib.Path(cfg.ckpt_root) / EXPERIMENT / cfg.preset / name).resolve()
+    params, fit = semantic.train_head(
+        jax.random.key(0), tcfg, head, tracker, batches(splits, shown, cached),
+        len(splits["train"]["ego"]), len(splits["val"]["ego"]), tc, freeze_tracker=pretrained,
+        weights=weights, ckpt_dir=ckpt, progress=cfg.progress)
+    summary = {"best_step": fit.best_step, "best_val_loss": fit.best_val,
+               "epochs_to_converge": fit.best_step * tc.batch_size / len(splits["train"]["ego"]),
+               "steps_run": fit.steps_run, "stopped_early": fit.stopped_early,
+               "train_wall_s": fit.wall_time}
+    return params, summary
+
+
+def table_4_1(cfg: Config, shown) -> tuple[dict, dict, dict, dict]:
+    """IoU rows, confusion matrices, test predictions and training summaries of Table 4.1."""
+    splits = junction_splits(cfg, binary=False)
+    weights = semantic.class_weights(splits["train"]["labels"], splits["train"]["label_mask"])
+    head = semantic.multiclass_head()
+    iou, confusion, preds, training = {}, {}, {}, {}
+    rows = [(m, m, True) for m in PRETRAINED] + [(f"{SCRATCH}_no_pretraining", SCRATCH, False)]
+    for row, model, pretrained in rows:
+        tcfg, tracker = pretrained_tracker(cfg.si, model)
+        if not pretrained:
+            tracker = dt.init_params(jax.random.key(1), tcfg)
+        params, training[row] = fit_head(cfg, row, tcfg, tracker, head, splits, shown,
+                                         weights=weights, pretrained=pretrained)
+        test = splits["test"]
+        preds[row] = predict_all(tcfg, head, params, test, shown)
+        conf = semantic.confusion_matrix(preds[row]["labels"], test["labels"], preds[row]["mask"])
+        confusion[row] = np.asarray(conf)
+        iou[row] = semantic.iou_table(conf)
+    training["class_weights"] = [float(w) for w in weights]
+    return iou, confusion, preds, training
+
+
+def binary_f1(cfg: Config, shown) -> tuple[dict, dict, dict]:
+    """Thesis 4.3.5: static vs dynamic sigmoid head (no weights), mean per-frame F1 of DYNAMIC."""
+    splits = junction_splits(cfg, binary=True)
+    head = semantic.binary_head()
+    scores, preds, training = {}, {}, {}
+    for model in BINARY:
+        tcfg, tracker = pretrained_tracker(cfg.si, model)
+        params, training[model] = fit_head(cfg, f"{model}_binary", tcfg, tracker, head, splits,
+                                           shown)
+        preds[model] = predict_all(tcfg, head, params, splits["test"], shown)
+        f1 = semantic.dynamic_scores(preds[model]["probs"], splits["test"]["labels"],
+                                     preds[model]["mask"]).f1
+        scores[model] = {"f1_dynamic": float(np.mean(f1))}
+    return scores, {"test": splits["test"], **preds}, training
+
+
+# ----------------------------------------------------------------------------- chapter 5.5
+def ms_datasets(ms: moving_sensor.Config, dataset: int = 2) -> dict[str, dict]:
+    """`moving_sensor.make_datasets` (the same keys, hence the same sequences), sampled in
+    fixed-size chunks so that the simulator compiles once rather than once per split."""
+    sim_cfg = msim.MovingSensorConfig(dataset=dataset, seq_len=ms.seq_len)
+    params = msim.MovingSensorParams()
+    chunk = min(64, max(ms.n_train, ms.n_val, ms.n_test))
+
+    def sample(keys):
+        pad = jnp.repeat(keys[-1:], chunk - keys.shape[0], 0)
+        seq = msim.sample_batch(jnp.concatenate([keys, pad]), sim_cfg, params)
+        return jax.tree.map(lambda x: x[:keys.shape[0]], seq)
+
+    train_keys = msim.dataset_keys(ms.data_seed, "train", ms.n_train + ms.n_val)
+    test_keys = msim.dataset_keys(ms.data_seed, "test", ms.n_test)
+    return {"train": tracking.materialise(sample, train_keys[:ms.n_train], chunk),
+            "val": tracking.materialise(sample, train_keys[ms.n_train:], chunk),
+            "test": tracking.materialise(sample, test_keys, chunk)}
+
+
+def moving_sensor_semantics(cfg: Config) -> tuple[np.ndarray, dict]:
+    """Fig 5.27: the two-layer decoder on the frozen Dataset 2 GRU3_VO tracker; per-frame F1
+    `(N, T)` of DYNAMIC on visible, predicted-occupied test cells."""
+    ms = cfg.ms
+    data = ms_datasets(ms)
+    tcfg = moving_sensor.tracker_config(ms, "GRU3_VO")
+    tracker, _ = tracking.train_and_select(
+        ms, tcfg, data, ms.shown_mask,
+        pathlib.Path(cfg.ckpt_root) / moving_sensor.EXPERIMENT / ms.preset / "dataset2_GRU3_VO")
+    sizes = {"train": cfg.ms_n_train, "val": cfg.ms_n_val, "test": cfg.ms_n_test}
+    splits = {s: {**subset(data[s], n), "labels": data[s]["dynamic"][:n].astype(np.int32)}
+              for s, n in sizes.items()}
+    head = semantic.decoder_head()
+    params, summary = fit_head(cfg, "dataset2_GRU3_VO_decoder", tcfg, tracker, head, splits,
+                               ms.shown_mask, steps=cfg.ms_steps, batch_size=cfg.ms_batch_size)
+    pred = predict_all(tcfg, head, params, splits["test"], ms.shown_mask)
+    f1 = semantic.dynamic_scores(pred["probs"], splits["test"]["labels"], pred["mask"]).f1
+    return np.asarray(f1), {**summary, "shown": ms.shown_mask}
+
+
+# ----------------------------------------------------------------------------- main
+def main(cfg: Config) -> dict:
+    t0 = time.perf_counter()
+    out = cfg.out_dir
+    out.mkdir(parents=True, exist_ok=True)
+    shown = cfg.si.shown_mask
+    iou, confusion, preds, training = table_4_1(cfg, shown)
+    binary, binary_preds, training["binary"] = binary_f1(cfg, shown)
+    f1, summary = moving_sensor_semantics(cfg)
+    ms_shown = summary.pop("shown")
+    training["dataset2/GRU3_VO_semantic"] = summary
+    mean, std = metrics.f1_curve(f1)
+    curves = {"dataset2/GRU3_VO_semantic": results.curve(mean, std, ~ms_shown)}
+    best = max(iou[m]["global"] for m in PRETRAINED)
+    tables = {"iou": iou, "binary_dynamic_f1": binary,
+              "confusion": {r: c.tolist() for r, c in confusion.items()},
+              "pretraining_gain_global_iou": {
+                  "best_pretrained_minus_no_pretraining":
+                      best - iou[f"{SCRATCH}_no_pretraining"]["global"],
+                  f"{SCRATCH}_minus_no_pretraining":
+                      iou[SCRATCH]["global"] - iou[f"{SCRATCH}_no_pretraining"]["global"]},
+              "semantic_f1_5_5": {"dataset2/GRU3_VO_semantic": {
+                  "mean_f1": float(np.mean(f1)), "blanked_mean_f1": float(f1[:, ~ms_shown].mean()),
+                  "shown_mean_f1": float(f1[:, ms_shown].mean())}}}
+    _figures(cfg, out, confusion, preds, binary_preds, curves, shown)
+    runtime = time.perf_counter() - t0
+    path = results.write_metrics(
+        out, experiment=EXPERIMENT, preset=cfg.preset, seeds=[cfg.si.data_seed, 0],
+        runtime_s=runtime, curves=curves, tables=tables, config=cfg,
+        extra={"training": training,
+               "grid": f"junction {cfg.si.grid_size} x {cfg.si.grid_size} cells of "
+                       f"{cfg.si.cell_size} m; moving sensor 45 x 45 of 1 m",
+               "labelled_scans": {"train": cfg.n_label_train * cfg.si.seq_len,
+                                  "test": cfg.n_label_test * cfg.si.seq_len},
+               "iou_convention": "confusion pooled over every test frame (shown and blanked) on "
+                                 "visible occupied labelled cells; global = pooled TP / "
+                                 "(TP + FP + FN) over classes",
+               "f1_convention": "per frame, DYNAMIC class; 4.3.5 on labelled returns, 5.5 on "
+                                "visible cells predicted occupied; empty frames score 0"})
+    print(json.dumps({k: tables[k] for k in ("iou", "binary_dynamic_f1", "semantic_f1_5_5")},
+                     indent=1))
+    print(f"metrics: {path}\nfigures: {sorted(str(p) for p in out.glob('*.png'))}")
+    return json.loads(path.read_text())
+
+
+def _figures(cfg, out, confusion, preds, binary_preds, curves, shown) -> None:
+    _plot_confusions(out / "fig4_14_confusion.png", confusion)
+    test = binary_preds["test"]
+    labelled = test["label_mask"][0] > 0
+    rows = {"ground truth": np.where(labelled, test["labels"][0], -1)}
+    rows.update({m: np.where(binary_preds[m]["mask"][0], binary_preds[m]["labels"][0], -1)
+                 for m in BINARY})
+    _plot_labels(out / "fig4_12_static_dynamic.png", rows, ["#d62728", "#2ca02c"],
+                 ["static", "dynamic"], shown,
+                 "Fig 4.12: static (red) vs dynamic (green) on the returns, test sequence 0")
+    gt, _ = class_labels(subset(test, 1))
+    rows = {"ground truth": np.where(labelled, gt[0], -1)}
+    rows.update({r: np.where(p["mask"][0], p["labels"][0], -1) for r, p in preds.items()
+                 if r in (PRETRAINED[0], f"{SCRATCH}_no_pretraining")})
+    _plot_labels(out / "classes_sequence.png", rows, CLASS_COLOURS, list(semantic.CLASS_NAMES),
+                 shown, "4-class labels on the returns, test sequence 0")
+    figures.plot_f1_curves(out / "fig5_27_semantic_f1.png",
+                           {"GRU3_VO + two-layer decoder": curves["dataset2/GRU3_VO_semantic"]},
+                           "Fig 5.27: dynamic-object F1, Dataset 2 (mean \u00b11 std)",
+                           ylabel="F1 of dynamic cells")
+
+
+def _plot_confusions(path: pathlib.Path, confusion: dict) -> None:
+    import matplotlib.pyplot as plt
+
+    names = [n[:4] for n in semantic.CLASS_NAMES]
+    fig, axes = plt.subplots(len(confusion), 2, figsize=(6.4, 3.0 * len(confusion)),
+                             squeeze=False)
+    for r, (row, conf) in enumerate(confusion.items()):
+        for c, (kind, norm) in enumerate((("row-normalised (recall)", semantic.row_normalised),
+                                          ("column-normalised (precision)",
+                                           semantic.column_normalised))):
+            ax, mat = axes[r, c], np.asarray(norm(conf))
+            ax.imshow(mat, vmin=0, vmax=1, cmap="Blues")
+            for i in range(mat.shape[0]):
+                for j in range(mat.shape[1]):
+                    ax.text(j, i, f"{mat[i, j]:.2f}", ha="center", va="center", fontsize=7,
+                            color="w" if mat[i, j] > 0.6 else "k")
+            ax.set_xticks(range(len(names)), names, fontsize=7)
+            ax.set_yticks(range(len(names)), names, fontsize=7)
+            ax.set_xlabel("predicted", fontsize=7)
+            ax.set_ylabel("true", fontsize=7)
+            ax.set_title(f"{row}\n{kind}", fontsize=8)
+    fig.suptitle("Fig 4.14: confusion matrices on the test scans", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _plot_labels(path, rows: dict, colours, labels, shown, title, every: int = 2) -> None:
+    """Rows of per-cell label maps `(T, H, W)` (-1 = not labelled / not counted), columns = steps."""
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import ListedColormap
+
+    cmap = ListedColormap(["#ffffff", *colours])
+    steps = list(range(0, len(shown), every))
+    fig, axes = plt.subplots(len(rows), len(steps), figsize=(1.5 * len(steps),
+                                                             1.6 * len(rows) + 0.6), squeeze=False)
+    for r, (name, codes) in enumerate(rows.items()):
+        for c, t in enumerate(steps):
+            ax = axes[r, c]
+            ax.imshow(codes[t] + 1, cmap=cmap, vmin=-0.5, vmax=len(colours) + 0.5,
+                      interpolation="nearest")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if r == 0:
+                ax.set_title(f"t={t + 1}" + ("" if shown[t] else " (blank)"), fontsize=7)
+        axes[r, 0].set_ylabel(name, fontsize=7)
+    handles = [plt.Rectangle((0, 0), 1, 1, color=col) for col in colours]
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=7, frameon=False)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout(rect=(0, 0.05, 1, 0.95))
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main(results.preset_cli(PRESETS, "quick", __doc__))

@@ -1,0 +1,70 @@
+"""Smoke run of the semantic-transfer CLI (experiments.semantics): Table 4.1 rows and columns,
+the binary F1, the 5.5 curve in the SPEC section 7 format, and CLI validation."""
+import dataclasses
+import json
+import re
+
+import numpy as np
+import pytest
+
+from experiments import results, semantics
+
+ROWS = ("GRU3DilConvBias_48", "GRU3DilConv_48", "GRU3DilConvBias_16",
+        "GRU3DilConvBias_48_no_pretraining")
+COLUMNS = ("background", "pedestrian", "cyclist", "vehicle", "global")
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sem")
+    _, cfg = semantics.PRESETS["smoke"]
+    cfg = dataclasses.replace(cfg, out=str(root / "r"), ckpt_root=str(root / "c"))
+    return cfg, semantics.main(cfg), root
+
+
+def test_smoke_writes_spec_results(smoke):
+    cfg, record, root = smoke
+    out = root / "r/semantics/smoke"
+    assert json.loads((out / "metrics.json").read_text()) == record
+    for key in ("experiment", "preset", "command", "seeds", "runtime_s", "package_version",
+                "curves", "tables"):
+        assert key in record
+    iou = record["tables"]["iou"]
+    assert set(iou) == set(ROWS)
+    for row in ROWS:
+        assert set(iou[row]) == set(COLUMNS)
+        assert iou[row]["global"] is not None and 0.0 <= iou[row]["global"] <= 1.0
+    for model in semantics.BINARY:
+        assert 0.0 <= record["tables"]["binary_dynamic_f1"][model]["f1_dynamic"] <= 1.0
+    curve = record["curves"]["dataset2/GRU3_VO_semantic"]
+    ms = cfg.ms
+    assert len(curve["f1_mean"]) == len(curve["f1_std"]) == ms.seq_len
+    assert curve["blanked"] == [t >= ms.shown for t in range(ms.seq_len)]
+    assert all(v is not None and 0.0 <= v <= 1.0 for v in curve["f1_mean"])
+    for row in ROWS:  # confusion matrices are 4 x 4 counts of the counted cells
+        conf = np.asarray(record["tables"]["confusion"][row])
+        assert conf.shape == (4, 4) and conf.sum() > 0
+    pngs = sorted(p.name for p in out.glob("*.png"))
+    assert pngs == ["classes_sequence.png", "fig4_12_static_dynamic.png",
+                    "fig4_14_confusion.png", "fig5_27_semantic_f1.png"]
+
+
+def test_class_labels_follow_semantic_convention():
+    classes = np.array([[[[0, 1, 2, 3, 4, 4]]]], np.int8)  # free, static, ped, cyc, veh, veh
+    occupancy = np.array([[[[1, 1, 1, 1, 1, 0]]]], np.uint8)
+    labels, labelled = semantics.class_labels({"classes": classes, "occupancy": occupancy})
+    assert labelled.tolist() == [[[[0, 1, 1, 1, 1, 0]]]]
+    assert labels[labelled > 0].tolist() == [0, 1, 2, 3]  # background, ped., cyc., vehicle
+
+
+@pytest.mark.parametrize("args,match", [
+    (["smoke", "--steps", "0"], "--steps must be >= 1, got 0"),
+    (["smoke", "--trackers", "nope"], "--trackers must be one of"),
+    (["smoke", "--n-label-train", "999"], "--n-label-train must be <= 6"),
+])
+def test_cli_rejects_bad_values(args, match, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        results.preset_cli(semantics.PRESETS, "quick", "doc", args=args)
+    assert exit_info.value.code == 2
+    err = " ".join(capsys.readouterr().err.replace("│", " ").split())
+    assert re.search(match, err), err
