@@ -22,7 +22,7 @@ from sims.teach_repeat.renderer import Camera
 from sims.teach_repeat.routes import OFFSETS, ROUTES, Controller, sample_route
 from sims.teach_repeat.world import World
 
-CACHE_VERSION = 6  # bump when the simulator changes what a configuration renders
+CACHE_VERSION = 8  # bump when the simulator changes what a configuration renders
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,7 +37,7 @@ class CollectConfig:
     repeat_spacing: float = 1.0  # metres of taught path between repeat frames
     offsets: tuple[float, ...] = OFFSETS
     controller: Controller = Controller()
-    variability: tuple[tuple[str, float], ...] = (("A", 1.0), ("B", 1.3), ("C", 1.0))  # weather change per route
+    variability: tuple[tuple[str, float], ...] = (("A", 1.0), ("B", 1.0), ("C", 1.0))  # weather change per route
     n_far_trees: int = 80
 
     def __post_init__(self):
