@@ -31,8 +31,6 @@ Everything is a pure function of `(cfg, params, state, inputs)`; `cfg` is a hash
 """
 from __future__ import annotations
 
-from functools import partial
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -153,30 +151,11 @@ def _step(cfg: TrackerConfig, params: dict, state: State, obs: jax.Array,
 
 def _run(cfg: TrackerConfig, params: dict, state: State, obs: jax.Array,
          ego: jax.Array | None, unroll: bool | int = 1,
-         layout: jax.Array | None = None) -> tuple[jax.Array, State]:
-    """obs (..., T, H, W, C) -> logits (..., T, H, W); the time loop is a lax.scan (`unroll`
-    only exists for the scan-versus-unrolled benchmark). The layout context is computed once,
-    before the scan."""
-    t_axis = obs.ndim - 4
-    xs = (jnp.moveaxis(obs, t_axis, 0),
-          None if ego is None else jnp.moveaxis(ego, ego.ndim - 2, 0))
-    ctx = _cell.context(params, layout, cfg)
-
-    def body(carry, x):
-        o, e = x
-        carry, logits = _update(cfg, params, carry, o, e, ctx)
-        return carry, logits
-
-    state, logits = lax.scan(body, state, xs, unroll=unroll)
-    return jnp.moveaxis(logits, 0, t_axis), state
-
-
-def _run_hidden(cfg: TrackerConfig, params: dict, state: State, obs: jax.Array,
-                ego: jax.Array | None, layout: jax.Array | None = None
-                ) -> tuple[jax.Array, jax.Array, State]:
-    """Like `_run`, but also returns the hidden state h_t of every step, all layers stacked
-    along channels: `(logits (..., T, H, W), hidden (..., T, H, W, sum C_l), final_state)`.
-    The semantic heads (dtrack.semantic) read it."""
+         layout: jax.Array | None = None, hidden: bool = False):
+    """obs (..., T, H, W, C) -> `(logits (..., T, H, W), final_state)`; with `hidden` also the
+    state h_t of every step, all layers stacked along channels: `(logits, hidden (..., T, H, W,
+    sum C_l), final_state)`. The time loop is a lax.scan (`unroll` only exists for the
+    scan-versus-unrolled benchmark). The layout context is computed once, before the scan."""
     t_axis = obs.ndim - 4
     xs = (jnp.moveaxis(obs, t_axis, 0),
           None if ego is None else jnp.moveaxis(ego, ego.ndim - 2, 0))
@@ -184,15 +163,21 @@ def _run_hidden(cfg: TrackerConfig, params: dict, state: State, obs: jax.Array,
 
     def body(carry, x):
         carry, logits = _update(cfg, params, carry, x[0], x[1], ctx)
-        return carry, (logits, jnp.concatenate(carry, -1))
+        return carry, ((logits, jnp.concatenate(carry, -1)) if hidden else (logits,))
 
-    state, (logits, hidden) = lax.scan(body, state, xs)
-    return jnp.moveaxis(logits, 0, t_axis), jnp.moveaxis(hidden, 0, t_axis), state
+    state, ys = lax.scan(body, state, xs, unroll=unroll)
+    return (*(jnp.moveaxis(y, 0, t_axis) for y in ys), state)
+
+
+def _run_hidden(cfg: TrackerConfig, params: dict, state: State, obs: jax.Array,
+                ego: jax.Array | None, layout: jax.Array | None = None
+                ) -> tuple[jax.Array, jax.Array, State]:
+    """`_run` with `hidden=True`; the semantic heads (dtrack.semantic) read its hidden states."""
+    return _run(cfg, params, state, obs, ego, 1, layout, hidden=True)
 
 
 _step_jit = jax.jit(_step, static_argnums=0)
-_run_jit = jax.jit(_run, static_argnums=(0, 5))
-_run_hidden_jit = jax.jit(_run_hidden, static_argnums=0)
+_run_jit = jax.jit(_run, static_argnums=(0, 5, 7))
 
 
 # ----------------------------------------------------------------------------- public API
@@ -223,10 +208,8 @@ def step(cfg: TrackerConfig, params: dict, state: State, obs, ego=None, layout=N
     return state, jax.nn.sigmoid(logits)
 
 
-def run_logits(cfg: TrackerConfig, params: dict, obs, ego=None, state: State | None = None,
-               layout=None):
-    """Filter a whole sequence: obs `(..., T, H, W, 2)`, ego `(..., T, 3)`, layout
-    `(..., H, W, C_layout)` -> `(logits (..., T, H, W), final_state)`."""
+def _sequence_args(cfg: TrackerConfig, obs, ego, state, layout) -> tuple:
+    """Checks the inputs of a whole-sequence call; returns them ready for `_run`."""
     _check_obs(cfg, obs, time_axis=True)
     shape = tuple(np.shape(obs))
     lead = shape[:-4]
@@ -236,8 +219,15 @@ def run_logits(cfg: TrackerConfig, params: dict, obs, ego=None, state: State | N
     _check_state(cfg, state, lead)
     _check_layout(cfg, layout, lead)
     ego = None if not cfg.ego_warp else jnp.asarray(ego, jnp.float32)
-    return _run_jit(cfg, params, tuple(state), jnp.asarray(obs, jnp.float32), ego, 1,
-                    _layout(cfg, layout))
+    return tuple(state), jnp.asarray(obs, jnp.float32), ego, _layout(cfg, layout)
+
+
+def run_logits(cfg: TrackerConfig, params: dict, obs, ego=None, state: State | None = None,
+               layout=None):
+    """Filter a whole sequence: obs `(..., T, H, W, 2)`, ego `(..., T, 3)`, layout
+    `(..., H, W, C_layout)` -> `(logits (..., T, H, W), final_state)`."""
+    state, obs, ego, layout = _sequence_args(cfg, obs, ego, state, layout)
+    return _run_jit(cfg, params, state, obs, ego, 1, layout)
 
 
 def run(cfg: TrackerConfig, params: dict, obs, ego=None, state: State | None = None,
@@ -254,17 +244,8 @@ def run_hidden(cfg: TrackerConfig, params: dict, obs, ego=None, state: State | N
     step: `(logits (..., T, H, W), hidden (..., T, H, W, sum C_l), final_state)`, where
     `hidden[..., t, :, :, :]` is the updated state h_t (all layers concatenated in layer order,
     48 maps for 3 x 16) from which `logits[..., t, :, :]` is decoded."""
-    _check_obs(cfg, obs, time_axis=True)
-    shape = tuple(np.shape(obs))
-    lead = shape[:-4]
-    _check_ego(cfg, ego, shape[:-3])
-    if state is None:
-        state = init_state(cfg, lead)
-    _check_state(cfg, state, lead)
-    _check_layout(cfg, layout, lead)
-    ego = None if not cfg.ego_warp else jnp.asarray(ego, jnp.float32)
-    return _run_hidden_jit(cfg, params, tuple(state), jnp.asarray(obs, jnp.float32), ego,
-                           _layout(cfg, layout))
+    state, obs, ego, layout = _sequence_args(cfg, obs, ego, state, layout)
+    return _run_jit(cfg, params, state, obs, ego, 1, layout, True)
 
 
 def predict(cfg: TrackerConfig, params: dict, state: State, n_steps: int, ego=None,
