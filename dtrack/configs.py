@@ -53,8 +53,10 @@ class TrackerConfig:
       convolutions; no candidate bias).
     layout_features / layout_kernel / layout_depth: the filter-generating CNN (ReLU convolutions
       on the layout, then one 1x1 head per recurrent layer); default receptive field 9x9.
-    dynamic_init_scale: initial scale of the dynamic-kernel head relative to the Glorot scale
-      of the other weights (thesis: 1/50).
+    dynamic_init_scale: scale of the layout-dependent part of the dynamic kernels relative to
+      the Glorot scale of the other weights (thesis: 1/50 at initialisation; here a fixed
+      multiplier on the kernel heads' weights, so it also slows their updates; see
+      dtrack/layout_net.py).
     """
 
     name: str

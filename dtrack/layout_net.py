@@ -6,14 +6,22 @@ biases (Dynamic Biases) or the per-pixel kernels of the candidate update (Dynami
     Dynamic Biases:  [b_f, b_r, b_h]_l = head_l(features)        # (..., H, W, 3 C_l)
     Dynamic Kernels: K_l = head_l(features)                      # (..., H, W, k_l^2, C_l)
 
-Each head is a 1x1 convolution. Design note (Dynamic Kernels start): the thesis starts the dynamic
-filter weights at 1/50 of the other weights' scale. Started so, with zero head biases, every
-generated kernel is ~0; the candidate state is the model's only path from the input to the state,
-so the filter starts blind and (measured) learned nothing in 250 Adam steps (F1 0.03 even on shown
-frames). The kernel heads' biases therefore start as an ordinary Glorot-scaled 5x5 kernel per map
-(the kernel every pixel shares, learned like any weight), and the layout-dependent part, the
-heads' 1x1 weights, starts at 1/50 scale: K_ij = K_shared + dK(layout_ij). The layout is constant over a sequence (static sensor), so the
+Each head is a 1x1 convolution. The layout is constant over a sequence (static sensor), so the
 context is computed once per sequence, outside the filter's `lax.scan`, and closed over.
+
+Design note (Dynamic Kernels scale). The thesis starts the dynamic filter weights at 1/50 of the
+other weights' scale because they grew an order of magnitude larger than the others in training.
+Two measured problems with doing exactly that here:
+- Started so, with zero head biases, every generated kernel is ~0. The candidate state is the
+  model's only path from the input to the state, so the filter starts blind: it learned nothing
+  in 250 Adam steps (F1 0.03 even on shown frames). The kernel heads' biases therefore hold one
+  ordinary Glorot-scaled 5x5 kernel per map (the kernel every pixel shares, learned like any
+  weight): K_ij = K_shared + dK(layout_ij).
+- Adam's steps do not depend on a weight's scale, so a 1/50 initial value is gone after a few
+  steps; the layout part then grew unchecked and training diverged after step 600 of 1000
+  (validation loss 0.0079 -> 0.025). So the 1/50 is a fixed multiplier on the heads' 1x1
+  weights, dK = (1/50) W f with W Glorot-initialised: the layout part starts at 1/50 and also
+  moves 50x more slowly than the other weights, under Adam as under Adagrad.
 """
 from __future__ import annotations
 
@@ -41,10 +49,9 @@ def head_channels(cfg: TrackerConfig) -> tuple[int, ...]:
 
 
 def init_layout_net(key: jax.Array, cfg: TrackerConfig) -> Params:
-    """Trunk convolutions `(k, k, F_in, F)` with zero biases, and one 1x1 head per layer. The
-    Dynamic Kernels heads' weights start at `cfg.dynamic_init_scale` (1/50) of the Glorot scale
-    that every other weight of the tracker uses, so the layout-dependent part of the kernels
-    starts that much smaller; their biases start as one shared Glorot kernel per map."""
+    """Trunk convolutions `(k, k, F_in, F)` with zero biases, and one 1x1 head per layer, all
+    Glorot-initialised. The Dynamic Kernels heads' biases start as one shared Glorot kernel per
+    map; their weights are scaled by `cfg.dynamic_init_scale` (1/50) when applied (see top)."""
     keys = jax.random.split(key, cfg.layout_depth + len(cfg.layers))
     f, k = cfg.layout_features, cfg.layout_kernel
     trunk, cin = [], cfg.layout_channels
@@ -54,8 +61,8 @@ def init_layout_net(key: jax.Array, cfg: TrackerConfig) -> Params:
     heads = []
     for kh, c, spec in zip(keys[cfg.layout_depth:], head_channels(cfg), cfg.layers):
         kw, kb = jax.random.split(kh)
-        if cfg.dynamic == "kernels":  # shared kernel in the bias, layout part at 1/50 (see top)
-            heads.append({"w": _glorot(kw, 1, cin, c, cfg.dynamic_init_scale),
+        if cfg.dynamic == "kernels":  # shared kernel in the bias (see top)
+            heads.append({"w": _glorot(kw, 1, cin, c),
                           "b": _shared_kernels(kb, spec.kernel, spec.features)})
         else:
             heads.append({"w": _glorot(kw, 1, cin, c), "b": jnp.zeros((c,), jnp.float32)})
@@ -83,8 +90,9 @@ def layout_context(params: Params, layout: jax.Array, cfg: TrackerConfig) -> tup
     for conv in params["trunk"]:
         feats = jax.nn.relu(conv2d(feats, conv["w"]) + conv["b"])
     out = []
+    scale = cfg.dynamic_init_scale if cfg.dynamic == "kernels" else 1.0
     for head, spec in zip(params["heads"], cfg.layers):
-        y = conv2d(feats, head["w"]) + head["b"]
+        y = scale * conv2d(feats, head["w"]) + head["b"]
         c = spec.features
         if cfg.dynamic == "biases":
             out.append({"b_gates": y[..., :2 * c], "b_cand": y[..., 2 * c:]})

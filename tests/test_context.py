@@ -52,14 +52,22 @@ def test_context_models_step_with_right_shapes(name):
     assert bool(jnp.all(jnp.isfinite(prob)))
 
 
-def test_dynamic_kernel_heads_start_at_one_fiftieth():
+def test_dynamic_kernel_heads_are_scaled_by_one_fiftieth():
+    """The heads' weights are Glorot like any other (same fan-in as the biases head) and the
+    layout-dependent kernel part is those weights times 1/50, so gradients reach them 50x
+    smaller too."""
+    from dtrack.layout_net import layout_context
     cfg, p = _setup("DynamicKernels")
     _, pb = _setup("DynamicBiases")
     ratio = float(jnp.std(p["layout_net"]["heads"][0]["w"])
                   / jnp.std(pb["layout_net"]["heads"][0]["w"]))
     # Same fan-in; the kernel head has 225 outputs against 27, so Glorot alone gives sqrt(...).
-    glorot = np.sqrt((16 + 27) / (16 + 225))
-    assert ratio == pytest.approx(glorot / 50, rel=0.1)
+    assert ratio == pytest.approx(np.sqrt((16 + 27) / (16 + 225)), rel=0.1)
+    layout = _layout(0)
+    shared = p["layout_net"]["heads"][0]["b"].reshape(25, 9)
+    varying = layout_context(p["layout_net"], layout, cfg)[0]["kernels"] - shared
+    unscaled = layout_context(p["layout_net"], layout, cfg.replace(dynamic_init_scale=1.0))
+    assert np.allclose(50 * varying, unscaled[0]["kernels"] - shared, atol=1e-5)
 
 
 def test_dynamic_kernels_start_from_a_shared_glorot_kernel():
