@@ -11,7 +11,7 @@ qualitative TP/FP/FN sequences over the layout (Fig 6.10, 6.11).
 
 `quick` differs from `paper` (the thesis) in: one run per model instead of three, 20-frame
 sequences (one 3 shown / 17 blanked period, the span the thesis plots) instead of 40 (two
-periods), 408 / 128 train / test sequences instead of 2040 / 400, Adam 5e-3 with batch 2 for 250
+periods), 408 / 128 train / test sequences instead of 2040 / 400, Adam 5e-3 with batch 1 for 1000
 steps instead of Adagrad 0.01 with batch 1 to convergence. Models, grid, simulator and schedule
 are the thesis's.
 
@@ -166,9 +166,9 @@ PRESETS = {
     "quick": ("Default, ~20 min on 2 CPU cores (RoadLayouts; add OSM with --layouts osm, ~15 "
               "min more): one run per model, 20-frame sequences, Adam.",
               Config(preset="quick", layouts=("roadlayouts",), runs=1, n_train=408, n_val=34,
-                     n_test=128, n_train_eval=102, seq_len=20, steps=250, batch_size=2,
-                     optimizer="adam", learning_rate=5e-3, grad_clip=1.0, eval_every=50,
-                     patience=3, ckpt_every=50, **_QUICK_OSM)),
+                     n_test=128, n_train_eval=102, seq_len=20, steps=1000, batch_size=1,
+                     optimizer="adam", learning_rate=5e-3, grad_clip=1.0, eval_every=100,
+                     patience=4, ckpt_every=100, **_QUICK_OSM)),
     "paper": ("Thesis scale: 2040/400 RoadLayouts and 6684/1671 OSM sequences of 40 frames, "
               "3 runs, Adagrad 0.01, batch 1.",
               Config(preset="paper")),
