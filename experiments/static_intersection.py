@@ -4,7 +4,7 @@ tracking pipeline, tuned on training sequences only, and the last observed state
 Fig 4.8 (a, b, c: F1 mean +-1 std over the 10 blanked steps = 1.25 s, parameter counts in the
 legends), Fig 4.9 (the output with no input at all: the learned static map) and a TP/FP/FN sequence.
 
-    python -m experiments.static_intersection            # 'quick' (~30 min alone on 2 CPU cores)
+    python -m experiments.static_intersection            # 'quick' (43 min on 2 shared CPU cores)
     python -m experiments.static_intersection smoke      # seconds; used by the tests
     python -m experiments.static_intersection paper      # thesis scale (GPU advised)
     python -m experiments.static_intersection quick --models RNN16_encoder GRU3DilConv_16
@@ -15,6 +15,14 @@ few hundred Adam steps (Adagrad 0.01 at batch 1 learns far too slowly for a 2-co
 and 48 map counts, kernels and dilations of every named model are kept. `paper` is the thesis
 setting: 100 x 100 at 0.2 m, 40 frames (10/10 twice), 780 training sequences (65 min at 8 Hz),
 75 test sequences (10 min), Adagrad 0.01, batch 1, early stopping on the validation loss.
+
+Cost of one quick training step (batch 2, 50 x 50, 20 frames, forward + backward), measured on
+the 2 CPU cores while one or two other training jobs shared them, in seconds: RNN16_encoder 0.20,
+RNN48_encoder 1.71, RNN48 1.49, RNN48_split 0.68, GRU3_16_ker3 0.66, GRU3_16_ker5 1.09,
+GRU3_16_ker7 1.83, GRU3DilConv_16 0.65, GRU3DilConv_16_A 0.99, GRU3DilConvBias_16 0.79,
+GRU3DilConv_48 0.74, GRU3DilConvBias_48 0.84; hence 200 steps each (the whole quick run took
+43 min so shared; roughly half of that alone, judging by timing runs). In 200 steps the GRUs
+are close to converged, the sigmoid RNNs are not (their validation loss still falls steeply).
 
 Writes results/static_intersection/<preset>/metrics.json (SPEC section 7; curves
 `intersection/<model>`, `intersection/model_free_tracker`, `intersection/last_observed`) and the
@@ -169,7 +177,7 @@ PRESETS = {
                      shown=4, blanked=4, steps=4, batch_size=2, optimizer="adam",
                      learning_rate=3e-3, eval_every=2, ckpt_every=2, n_tune=2,
                      static_map_steps=3, progress=False)),
-    "quick": ("Default, ~30 min alone on 2 CPU cores: 50 x 50 cells of 0.4 m (the thesis area at "
+    "quick": ("Default, ~25-45 min on 2 CPU cores: 50 x 50 cells of 0.4 m (the thesis area at "
               "half resolution), one 10/10 period, 300 training sequences, Adam.",
               Config(preset="quick", grid_size=50, cell_size=0.4, n_train=300, n_val=16,
                      n_test=100, seq_len=20, steps=200, batch_size=2, optimizer="adam",
