@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dtrack import filter as dt
-from dtrack import metrics, train
+from dtrack import metrics
 from dtrack.configs import with_features
 from experiments import figures, results, tracking
 from sims import moving_sensor as ms
@@ -31,20 +31,13 @@ EXPERIMENT = "moving_sensor"
 
 
 @dataclass(frozen=True)
-class Config:
+class Config(tracking.TrainingFields):
     preset: str = "quick"
     """Name of the preset; results go to <out>/moving_sensor/<preset>/."""
     datasets: tuple[int, ...] = (1, 2)
     """Synthetic datasets of thesis 5.3.1: 1 = static objects, 2 = static and dynamic."""
     models: tuple[str, ...] = ("GRU3_VO", "GRU3_no_VO")
     """Named trackers (dtrack.configs); thesis: GRU3 with / without the ego-motion warp."""
-    runs: int = 1
-    """Independent initialisations per model (thesis: 5); the run with the best validation loss
-    is evaluated, all runs are listed in the tables."""
-    data_seed: int = 0
-    """Seed of the simulated datasets (train/val/test keys never overlap)."""
-    init_seed: int = 0
-    """Run r initialises with key(init_seed + r) and shuffles with seed init_seed + r."""
     n_train: int = 800
     """Training sequences (thesis: 800)."""
     n_val: int = 100
@@ -59,33 +52,12 @@ class Config:
     """Feature maps per GRU layer (thesis: 16)."""
     kernel: int = 7
     """Kernel size of the GRU convolutions (thesis GRU3: 7)."""
-    steps: int = 20000
-    """Maximum optimiser steps per run."""
-    batch_size: int = 1
-    """Sequences per step (thesis: 1)."""
-    optimizer: str = "adagrad"
-    """'adagrad' (thesis), 'adam' or 'sgd'."""
-    learning_rate: float = 0.01
-    """Learning rate (thesis: Adagrad 0.01)."""
-    grad_clip: float | None = None
-    """Optional global-norm gradient clip."""
-    eval_every: int = 500
-    """Steps between validation passes."""
-    patience: int = 10
-    """Validation passes without improvement before early stopping."""
-    ckpt_every: int = 500
-    """Steps between orbax checkpoints."""
     n_examples: int = 2
     """Qualitative test sequences drawn per dataset."""
-    out: str = "results"
-    """Root folder of the results."""
-    ckpt_root: str = "checkpoints"
-    """Root folder of the training checkpoints (resume by rerunning the same command)."""
-    progress: bool = True
-    """Show a progress bar with loss and ETA."""
 
     def __post_init__(self):
-        for name in ("runs", "n_train", "n_test", "seq_len", "features", "steps", "batch_size"):
+        super().__post_init__()
+        for name in ("n_train", "n_test", "seq_len", "features"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got "
                                  f"{getattr(self, name)}")
@@ -107,13 +79,6 @@ class Config:
     @property
     def shown_mask(self) -> np.ndarray:
         return tracking.schedule(self.seq_len, self.shown, self.seq_len - self.shown)
-
-    def train_config(self, run: int) -> train.TrainConfig:
-        return train.TrainConfig(steps=self.steps, batch_size=self.batch_size,
-                                 optimizer=self.optimizer, learning_rate=self.learning_rate,
-                                 grad_clip=self.grad_clip, eval_every=self.eval_every,
-                                 patience=self.patience, ckpt_every=self.ckpt_every,
-                                 log_every=min(50, self.eval_every), seed=self.init_seed + run)
 
 
 PRESETS = {

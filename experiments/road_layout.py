@@ -4,7 +4,7 @@ fresh sequences of the training layouts. Reproduces Fig 6.15/6.16 (F1 mean +-1 s
 shown / 17 blanked), the Static Biases overfitting of Fig 6.18 (test versus train layouts) and
 qualitative TP/FP/FN sequences over the layout (Fig 6.10, 6.11).
 
-    python -m experiments.road_layout            # 'quick' preset (~20 min on 2 CPU cores)
+    python -m experiments.road_layout            # 'quick' preset (52 min measured, cores shared)
     python -m experiments.road_layout smoke      # seconds; used by the tests
     python -m experiments.road_layout paper      # thesis scale (GPU advised)
     python -m experiments.road_layout quick --steps 400 --runs 3   # override any field
@@ -31,7 +31,7 @@ import jax
 import numpy as np
 
 from dtrack import filter as dt
-from dtrack import metrics, train
+from dtrack import metrics
 from dtrack.configs import CONTEXT_NAMES, with_features
 from experiments import figures, results, tracking
 from sims import road_layouts as rl
@@ -40,17 +40,13 @@ EXPERIMENT = "road_layout"
 
 
 @dataclass(frozen=True)
-class Config:
+class Config(tracking.TrainingFields):
     preset: str = "quick"
     """Name of the preset; results go to <out>/road_layout/<preset>/."""
     models: tuple[str, ...] = CONTEXT_NAMES
     """Chapter 6 trackers (thesis Table 6.2)."""
     runs: int = 3
     """Independent initialisations per model (thesis: 3); the best validation loss is scored."""
-    data_seed: int = 0
-    """Seed of the simulated sequences (train / val / test keys never overlap)."""
-    init_seed: int = 0
-    """Run r initialises with key(init_seed + r) and shuffles with seed init_seed + r."""
     n_train: int = 2040
     """Training sequences, spread equally over the 17 training layouts (thesis: 2040)."""
     n_val: int = 170
@@ -71,18 +67,8 @@ class Config:
     """Kernel of the GRU convolutions (thesis: 5)."""
     steps: int = 40000
     """Maximum optimiser steps per run."""
-    batch_size: int = 1
-    """Sequences per step (thesis: 1)."""
-    optimizer: str = "adagrad"
-    """'adagrad' (thesis), 'adam' or 'sgd'."""
-    learning_rate: float = 0.01
-    """Learning rate (thesis: Adagrad 0.01)."""
-    grad_clip: float | None = None
-    """Optional global-norm gradient clip."""
     eval_every: int = 1000
     """Steps between validation passes."""
-    patience: int = 10
-    """Validation passes without improvement before early stopping."""
     ckpt_every: int = 1000
     """Steps between orbax checkpoints."""
     layouts: tuple[str, ...] = ("roadlayouts", "osm")
@@ -106,16 +92,11 @@ class Config:
     """OSM fresh sequences on training segments, scored like the test set."""
     examples: tuple[str, ...] = ("test_6", "test_2", "test_1")
     """Test layouts of the qualitative figures (staircase of turns, hairpin, 45 deg bend)."""
-    out: str = "results"
-    """Root folder of the results."""
-    ckpt_root: str = "checkpoints"
-    """Root folder of the training checkpoints (resume by rerunning the same command)."""
-    progress: bool = True
-    """Show a progress bar with loss and ETA."""
 
     def __post_init__(self):
-        for name in ("runs", "n_train", "n_val", "n_test", "n_train_eval", "features", "steps",
-                     "batch_size", "shown", "blanked"):
+        super().__post_init__()
+        for name in ("n_train", "n_val", "n_test", "n_train_eval", "features", "shown",
+                     "blanked"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got "
                                  f"{getattr(self, name)}")
@@ -146,13 +127,6 @@ class Config:
     def sim(self) -> rl.RoadLayoutsConfig:
         return rl.RoadLayoutsConfig(seq_len=self.seq_len)
 
-    def train_config(self, run: int) -> train.TrainConfig:
-        return train.TrainConfig(steps=self.steps, batch_size=self.batch_size,
-                                 optimizer=self.optimizer, learning_rate=self.learning_rate,
-                                 grad_clip=self.grad_clip, eval_every=self.eval_every,
-                                 patience=self.patience, ckpt_every=self.ckpt_every,
-                                 log_every=min(50, self.eval_every), seed=self.init_seed + run)
-
 
 _QUICK_OSM = dict(osm_n_train=400, osm_n_val=30, osm_n_test=100, osm_n_train_eval=60)
 PRESETS = {
@@ -163,8 +137,8 @@ PRESETS = {
                      osm_n_train_eval=4, osm_layers=1, features=2, kernel=3, steps=2,
                      batch_size=2, eval_every=2, ckpt_every=2, examples=("test_0",),
                      progress=False)),
-    "quick": ("Default, ~20 min on 2 CPU cores (RoadLayouts; add OSM with --layouts osm, ~15 "
-              "min more): one run per model, 20-frame sequences, Adam.",
+    "quick": ("Default, 52 min measured on 2 shared CPU cores (RoadLayouts; add OSM with "
+              "--layouts osm): one run per model, 20-frame sequences, Adam, 1000 steps.",
               Config(preset="quick", layouts=("roadlayouts",), runs=1, n_train=408, n_val=34,
                      n_test=128, n_train_eval=102, seq_len=20, steps=1000, batch_size=1,
                      optimizer="adam", learning_rate=5e-3, grad_clip=1.0, eval_every=100,

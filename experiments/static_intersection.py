@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dtrack import baselines, metrics, train
+from dtrack import baselines, metrics
 from dtrack import filter as dt
 from dtrack.configs import NAMES
 from experiments import figures, results, tracking
@@ -63,17 +63,11 @@ BASELINES = ("model_free_tracker", "last_observed")
 
 
 @dataclass(frozen=True)
-class Config:
+class Config(tracking.TrainingFields):
     preset: str = "quick"
     """Name of the preset; results go to <out>/static_intersection/<preset>/."""
     models: tuple[str, ...] = ARCHITECTURES
     """Fig 4.8 architectures to train (dtrack.configs names)."""
-    runs: int = 1
-    """Independent initialisations per model; the best validation loss is evaluated."""
-    data_seed: int = 0
-    """Seed of the simulated junction (train/val/test keys never overlap)."""
-    init_seed: int = 0
-    """Run r initialises with key(init_seed + r) and shuffles with seed init_seed + r."""
     grid_size: int = 100
     """Grid cells per side (thesis: 100)."""
     cell_size: float = 0.2
@@ -92,34 +86,19 @@ class Config:
     """Frames blanked per period (thesis: 10 = 1.25 s)."""
     steps: int = 100000
     """Maximum optimiser steps per model (early stopping ends most runs sooner)."""
-    batch_size: int = 1
-    """Sequences per step (thesis: 1)."""
-    optimizer: str = "adagrad"
-    """'adagrad' (thesis), 'adam' or 'sgd'."""
-    learning_rate: float = 0.01
-    """Learning rate (thesis: Adagrad 0.01)."""
-    grad_clip: float | None = None
-    """Optional global-norm gradient clip."""
     eval_every: int = 1000
     """Steps between validation passes."""
-    patience: int = 10
-    """Validation passes without improvement before early stopping."""
     ckpt_every: int = 1000
     """Steps between orbax checkpoints."""
     n_tune: int = 40
     """Training sequences the model-free tracker's parameters are tuned on."""
     static_map_steps: int = 20
     """Fig 4.9: filter steps run on all-blanked input before showing the output."""
-    out: str = "results"
-    """Root folder of the results."""
-    ckpt_root: str = "checkpoints"
-    """Root folder of the training checkpoints (resume by rerunning the same command)."""
-    progress: bool = True
-    """Show a progress bar with loss and ETA."""
 
     def __post_init__(self):
-        for name in ("runs", "grid_size", "n_train", "n_val", "n_test", "seq_len", "blanked",
-                     "steps", "batch_size", "n_tune", "static_map_steps"):
+        super().__post_init__()
+        for name in ("grid_size", "n_train", "n_val", "n_test", "seq_len", "blanked", "n_tune",
+                     "static_map_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got "
                                  f"{getattr(self, name)}")
@@ -161,13 +140,6 @@ class Config:
     def sim(self) -> si.IntersectionConfig:
         return si.IntersectionConfig(grid_size=self.grid_size, cell_size=self.cell_size,
                                      seq_len=self.seq_len)
-
-    def train_config(self, run: int) -> train.TrainConfig:
-        return train.TrainConfig(steps=self.steps, batch_size=self.batch_size,
-                                 optimizer=self.optimizer, learning_rate=self.learning_rate,
-                                 grad_clip=self.grad_clip, eval_every=self.eval_every,
-                                 patience=self.patience, ckpt_every=self.ckpt_every,
-                                 log_every=min(50, self.eval_every), seed=self.init_seed + run)
 
 
 PRESETS = {

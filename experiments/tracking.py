@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import pathlib
 import time
+from dataclasses import dataclass
 from typing import Callable
 
 import jax
@@ -20,6 +21,57 @@ from dtrack import filter as dt
 from dtrack import metrics, train
 
 UINT8_FIELDS = ("visibility", "occupancy", "unoccluded", "dynamic", "layout")
+
+
+@dataclass(frozen=True)
+class TrainingFields:
+    """The training fields every tracking experiment's `Config` shares (it subclasses this and
+    redeclares a field to change its default). Defaults are the thesis's schedule: Adagrad 0.01,
+    batch 1, early stopping on the validation loss."""
+
+    runs: int = 1
+    """Independent initialisations per model; the run with the best validation loss is
+    evaluated and every run is listed in the tables."""
+    data_seed: int = 0
+    """Seed of the simulated datasets (train/val/test keys never overlap)."""
+    init_seed: int = 0
+    """Run r initialises with key(init_seed + r) and shuffles with seed init_seed + r."""
+    steps: int = 20000
+    """Maximum optimiser steps per run."""
+    batch_size: int = 1
+    """Sequences per step (thesis: 1)."""
+    optimizer: str = "adagrad"
+    """'adagrad' (thesis), 'adam' or 'sgd'."""
+    learning_rate: float = 0.01
+    """Learning rate (thesis: Adagrad 0.01)."""
+    grad_clip: float | None = None
+    """Optional global-norm gradient clip."""
+    eval_every: int = 500
+    """Steps between validation passes."""
+    patience: int = 10
+    """Validation passes without improvement before early stopping."""
+    ckpt_every: int = 500
+    """Steps between orbax checkpoints."""
+    out: str = "results"
+    """Root folder of the results."""
+    ckpt_root: str = "checkpoints"
+    """Root folder of the training checkpoints (resume by rerunning the same command)."""
+    progress: bool = True
+    """Show a progress bar with loss and ETA."""
+
+    def __post_init__(self):
+        for name in ("runs", "steps", "batch_size", "eval_every", "ckpt_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got "
+                                 f"{getattr(self, name)}")
+
+    def train_config(self, run: int) -> train.TrainConfig:
+        """`dtrack.train.TrainConfig` of run `run` (its shuffling seed is init_seed + run)."""
+        return train.TrainConfig(steps=self.steps, batch_size=self.batch_size,
+                                 optimizer=self.optimizer, learning_rate=self.learning_rate,
+                                 grad_clip=self.grad_clip, eval_every=self.eval_every,
+                                 patience=self.patience, ckpt_every=self.ckpt_every,
+                                 log_every=min(50, self.eval_every), seed=self.init_seed + run)
 
 
 def materialise(sample: Callable[[jax.Array], object], keys: jax.Array,
