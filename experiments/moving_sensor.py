@@ -105,11 +105,12 @@ def make_datasets(cfg: Config, dataset: int) -> dict[str, dict]:
     sim_cfg = ms.MovingSensorConfig(dataset=dataset, seq_len=cfg.seq_len)
     params = ms.MovingSensorParams()
     sample = lambda keys: ms.sample_batch(keys, sim_cfg, params)
+    chunk = min(64, max(cfg.n_train, cfg.n_val, cfg.n_test))  # one shape: one compilation
     train_keys = ms.dataset_keys(cfg.data_seed, "train", cfg.n_train + cfg.n_val)
-    return {"train": tracking.materialise(sample, train_keys[:cfg.n_train]),
-            "val": tracking.materialise(sample, train_keys[cfg.n_train:]),
-            "test": tracking.materialise(sample, ms.dataset_keys(cfg.data_seed, "test",
-                                                                 cfg.n_test))}
+    test_keys = ms.dataset_keys(cfg.data_seed, "test", cfg.n_test)
+    return {"train": tracking.materialise(sample, train_keys[:cfg.n_train], chunk),
+            "val": tracking.materialise(sample, train_keys[cfg.n_train:], chunk),
+            "test": tracking.materialise(sample, test_keys, chunk)}
 
 
 def evaluate(cfg: Config, tcfg: dt.TrackerConfig, params: dict, test: dict):

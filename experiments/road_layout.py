@@ -27,7 +27,6 @@ import pathlib
 import time
 from dataclasses import dataclass
 
-import jax
 import numpy as np
 
 from dtrack import filter as dt
@@ -198,14 +197,11 @@ def tracker_config(cfg: Config, name: str, lay: Layouts) -> dt.TrackerConfig:
 
 def make_datasets(cfg: Config, lay: Layouts, chunk: int = 32) -> dict[str, dict]:
     """train / val / train_eval sequences on the training layouts (consecutive, disjoint keys)
-    and test sequences on the test layouts, as compact host arrays. The simulator always runs
-    on `chunk` sequences (the last chunk padded), so it compiles once."""
+    and test sequences on the test layouts, as compact host arrays (`tracking.materialise`
+    always runs the simulator on `chunk` sequences, so it compiles once)."""
 
     def sample(keys_ids):
-        n = len(keys_ids)
-        padded = np.concatenate([keys_ids, np.repeat(keys_ids[-1:], chunk - n, 0)])
-        seq = lay.sample(padded[:, :2].astype(np.uint32), padded[:, 2])
-        return jax.tree.map(lambda a: a[:n], seq)
+        return lay.sample(keys_ids[:, :2].astype(np.uint32), keys_ids[:, 2])
 
     def split(name, n):
         keys, ids = lay.dataset(cfg.data_seed, name, n)

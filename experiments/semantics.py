@@ -33,14 +33,12 @@ import time
 from dataclasses import dataclass
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from dtrack import filter as dt
 from dtrack import metrics, semantic, train
 from experiments import figures, moving_sensor, results, tracking
 from experiments import static_intersection as si_exp
-from sims import moving_sensor as msim
 
 EXPERIMENT = "semantics"
 PRETRAINED = ("GRU3DilConvBias_48", "GRU3DilConv_48", "GRU3DilConvBias_16")
@@ -165,14 +163,6 @@ def class_labels(data: dict) -> tuple[np.ndarray, np.ndarray]:
     return np.where(labelled, classes - 1, 0), labelled.astype(np.uint8)
 
 
-def _chunks(n: int, chunk: int):
-    """Index arrays of `chunk` sequences covering 0..n-1 (the last one padded by repeating its
-    last index, so every call has one shape) and how many of each are real."""
-    for start in range(0, n, chunk):
-        idx = np.arange(start, min(start + chunk, n))
-        yield np.concatenate([idx, np.full(chunk - len(idx), idx[-1])]), len(idx)
-
-
 _tracker_outputs = jax.jit(semantic.tracker_outputs, static_argnums=0)
 
 
@@ -181,7 +171,7 @@ def hidden_states(tcfg: dt.TrackerConfig, tracker: dict, data: dict, shown: np.n
     """The frozen tracker's occupancy logits `(N, T, H, W)` float32 and hidden states
     `(N, T, H, W, C)` float16 on the tracking schedule, computed once for all head steps."""
     logits, hidden = [], []
-    for idx, real in _chunks(len(data["ego"]), chunk):
+    for idx, real in tracking.padded_chunks(len(data["ego"]), chunk):
         occ, h = _tracker_outputs(tcfg, tracker, tracking.batch_of(data, idx, shown))
         logits.append(np.asarray(occ)[:real])
         hidden.append(np.asarray(h, np.float16)[:real])
@@ -206,7 +196,7 @@ def batches(splits: dict, shown: np.ndarray, cached: dict | None):
 def predict_all(tcfg, head, params, split: dict, shown, chunk: int = 4) -> dict[str, np.ndarray]:
     """`semantic.predict` over every sequence of `split`, as host arrays."""
     out: dict[str, list] = {}
-    for idx, real in _chunks(len(split["ego"]), chunk):
+    for idx, real in tracking.padded_chunks(len(split["ego"]), chunk):
         batch = batches({"test": split}, shown, None)("test", idx)
         for k, v in semantic.predict(tcfg, head, params, batch).items():
             out.setdefault(k, []).append(np.asarray(v)[:real])
@@ -291,30 +281,11 @@ def binary_f1(cfg: Config, shown) -> tuple[dict, dict, dict]:
 
 
 # ----------------------------------------------------------------------------- chapter 5.5
-def ms_datasets(ms: moving_sensor.Config, dataset: int = 2) -> dict[str, dict]:
-    """`moving_sensor.make_datasets` (the same keys, hence the same sequences), sampled in
-    fixed-size chunks so that the simulator compiles once rather than once per split."""
-    sim_cfg = msim.MovingSensorConfig(dataset=dataset, seq_len=ms.seq_len)
-    params = msim.MovingSensorParams()
-    chunk = min(64, max(ms.n_train, ms.n_val, ms.n_test))
-
-    def sample(keys):
-        pad = jnp.repeat(keys[-1:], chunk - keys.shape[0], 0)
-        seq = msim.sample_batch(jnp.concatenate([keys, pad]), sim_cfg, params)
-        return jax.tree.map(lambda x: x[:keys.shape[0]], seq)
-
-    train_keys = msim.dataset_keys(ms.data_seed, "train", ms.n_train + ms.n_val)
-    test_keys = msim.dataset_keys(ms.data_seed, "test", ms.n_test)
-    return {"train": tracking.materialise(sample, train_keys[:ms.n_train], chunk),
-            "val": tracking.materialise(sample, train_keys[ms.n_train:], chunk),
-            "test": tracking.materialise(sample, test_keys, chunk)}
-
-
 def moving_sensor_semantics(cfg: Config) -> tuple[np.ndarray, dict]:
     """Fig 5.27: the two-layer decoder on the frozen Dataset 2 GRU3_VO tracker; per-frame F1
     `(N, T)` of DYNAMIC on visible, predicted-occupied test cells."""
     ms = cfg.ms
-    data = ms_datasets(ms)
+    data = moving_sensor.make_datasets(ms, 2)
     tcfg = moving_sensor.tracker_config(ms, "GRU3_VO")
     tracker, _ = tracking.train_and_select(
         ms, tcfg, data, ms.shown_mask,

@@ -37,6 +37,7 @@ import functools
 import json
 import pathlib
 import time
+import types
 from dataclasses import dataclass
 
 import jax
@@ -162,23 +163,17 @@ PRESETS = {
 
 
 # ----------------------------------------------------------------------------- data
+def _sample(cfg: Config, keys: jax.Array) -> types.SimpleNamespace:
+    """The junction's sequences under the `experiments.tracking` field names (`visibility`,
+    `occupancy`, `unoccluded`) plus the labels `dynamic` and `classes` (sims.intersection codes)."""
+    seq = si.sample_batch(keys, cfg.sim, si.IntersectionParams())
+    return types.SimpleNamespace(visibility=seq.visible, occupancy=seq.occupied,
+                                 unoccluded=seq.target, dynamic=seq.dynamic, classes=seq.classes)
+
+
 def _materialise(cfg: Config, keys: jax.Array, chunk: int) -> dict[str, np.ndarray]:
-    """Simulated sequences as compact host arrays in the `experiments.tracking` layout
-    (`visibility`, `occupancy` uint8, `ego` zeros: the sensor is static) plus the labels
-    `unoccluded`, `dynamic` (uint8) and `classes` (int8, sims.intersection codes). Every call
-    samples `chunk` keys (the last chunk padded), so the simulator compiles once."""
-    parts: dict[str, list] = {}
-    n = keys.shape[0]
-    for start in range(0, n, chunk):
-        part = keys[start:start + chunk]
-        padded = jnp.concatenate([part, jnp.repeat(part[-1:], chunk - part.shape[0], 0)])
-        seq = si.sample_batch(padded, cfg.sim, si.IntersectionParams())
-        fields = {"visibility": seq.visible, "occupancy": seq.occupied,
-                  "unoccluded": seq.target, "dynamic": seq.dynamic, "classes": seq.classes}
-        for name, value in fields.items():
-            dtype = np.int8 if name == "classes" else np.uint8
-            parts.setdefault(name, []).append(np.asarray(value[:part.shape[0]]).astype(dtype))
-    data = {k: np.concatenate(v) for k, v in parts.items()}
+    """Compact host arrays of the sequences of `keys`, with `ego` zeros (the sensor is static)."""
+    data = tracking.materialise(lambda k: _sample(cfg, k), keys, chunk)
     data["ego"] = np.zeros((*data["visibility"].shape[:2], 3), np.float32)
     return data
 
@@ -220,10 +215,6 @@ def observations(data: dict, shown: np.ndarray) -> np.ndarray:
     """Tracker inputs `(N, T, H, W, 2)` float32, all zeros where the input is blanked."""
     obs = np.stack([data["visibility"], data["occupancy"]], -1).astype(np.float32)
     return obs * shown[None, :, None, None, None]
-
-
-def f1_of(prob: np.ndarray, data: dict) -> np.ndarray:
-    return tracking.f1_per_frame(prob, data)
 
 
 def tune_model_free(cfg: Config, train_data: dict) -> tuple[baselines.TrackerParams, dict]:
@@ -288,7 +279,7 @@ def main(cfg: Config) -> dict:
         tcfg, params, runs = trained_tracker(cfg, name)
         trained[name] = (tcfg, params)
         probs[name] = tracking.predict_logits(tcfg, params, test, cfg.shown_mask)
-        f1s[name] = f1_of(probs[name], test)
+        f1s[name] = tracking.f1_per_frame(probs[name], test)
         best = min(runs, key=lambda r: r["best_val_loss"] if r["best_val_loss"] == r[
             "best_val_loss"] else np.inf)
         tables["params"][name] = dt.count_params(params)
@@ -300,7 +291,7 @@ def main(cfg: Config) -> dict:
     base_probs, tuning = run_baselines(cfg, data)
     tuning["wall_s"] = time.perf_counter() - t_base
     for name, p in base_probs.items():
-        probs[name], f1s[name] = p, f1_of(p, test)
+        probs[name], f1s[name] = p, tracking.f1_per_frame(p, test)
     for name, f1 in f1s.items():
         mean, std = metrics.f1_curve(f1)
         curves[f"intersection/{name}"] = results.curve(mean, std, blanked)

@@ -21,6 +21,7 @@ from dtrack import filter as dt
 from dtrack import metrics, train
 
 UINT8_FIELDS = ("visibility", "occupancy", "unoccluded", "dynamic", "layout")
+INT8_FIELDS = ("classes",)  # per-cell class codes of a simulator
 
 
 @dataclass(frozen=True)
@@ -74,17 +75,28 @@ class TrainingFields:
                                  log_every=min(50, self.eval_every), seed=self.init_seed + run)
 
 
+def padded_chunks(n: int, chunk: int):
+    """Index arrays `(chunk,)` covering 0..n-1 in order, the last one padded by repeating its
+    last index so that every call has one shape (one compilation), with how many are real."""
+    for start in range(0, n, chunk):
+        idx = np.arange(start, min(start + chunk, n))
+        yield np.concatenate([idx, np.full(chunk - len(idx), idx[-1])]), len(idx)
+
+
 def materialise(sample: Callable[[jax.Array], object], keys: jax.Array,
                 chunk: int = 64) -> dict[str, np.ndarray]:
-    """Run a vmapped simulator `sample(keys) -> Sequence` over `keys` (N, 2) in chunks and keep
-    the grids as uint8 host arrays."""
+    """Run a vmapped simulator `sample(keys) -> Sequence` over `keys` (N, ...) in chunks of
+    exactly `chunk` keys (the last padded, so the simulator compiles once) and keep the grids as
+    uint8 (class maps int8) host arrays. Each sequence depends on its own key only, so the
+    padding changes no value."""
     parts: dict[str, list] = {}
-    for start in range(0, keys.shape[0], chunk):
-        seq = sample(keys[start:start + chunk])
-        for name in (*UINT8_FIELDS, "ego", "poses", "layout_id"):
+    for idx, real in padded_chunks(keys.shape[0], chunk):
+        seq = sample(keys[idx])
+        for name in (*UINT8_FIELDS, *INT8_FIELDS, "ego", "poses", "layout_id"):
             if hasattr(seq, name):
-                value = np.asarray(getattr(seq, name))
-                value = value.astype(np.uint8) if name in UINT8_FIELDS else value
+                value = np.asarray(getattr(seq, name))[:real]
+                if name in UINT8_FIELDS or name in INT8_FIELDS:
+                    value = value.astype(np.uint8 if name in UINT8_FIELDS else np.int8)
                 parts.setdefault(name, []).append(value)
     return {k: np.concatenate(v) for k, v in parts.items()}
 

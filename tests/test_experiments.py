@@ -60,3 +60,28 @@ def test_cli_rejects_bad_values(args, match, capsys):
 def test_cli_default_preset_is_quick():
     cfg = results.preset_cli(moving_sensor.PRESETS, "quick", "doc", args=["--steps", "7"])
     assert cfg.preset == "quick" and cfg.steps == 7 and cfg.features == 8
+
+
+def test_materialise_pads_chunks_to_one_shape_and_keeps_values():
+    """The simulator always sees `chunk` keys (one compilation); padding changes no sequence."""
+    import types
+
+    from experiments import tracking
+
+    seen = []
+
+    def sample(keys):
+        seen.append(keys.shape)
+        grid = (keys[:, :, None, None] % 2).astype(np.float32) * np.ones((1, 3, 4, 4))
+        return types.SimpleNamespace(visibility=grid, occupancy=1 - grid,
+                                     classes=keys[:, :, None, None] % 5 * np.ones((1, 3, 4, 4)))
+
+    keys = np.arange(7 * 3).reshape(7, 3)
+    data = tracking.materialise(sample, keys, chunk=3)
+    assert seen == [(3, 3)] * 3
+    whole = sample(keys)
+    assert data["visibility"].dtype == np.uint8 and data["classes"].dtype == np.int8
+    assert np.array_equal(data["visibility"], whole.visibility)
+    assert np.array_equal(data["classes"], whole.classes)
+    assert [(list(i), r) for i, r in tracking.padded_chunks(5, 2)] == [
+        ([0, 1], 2), ([2, 3], 2), ([4, 4], 1)]
