@@ -7,6 +7,7 @@ legends), Fig 4.9 (the output with no input at all: the learned static map) and 
     python -m experiments.static_intersection            # 'quick' (43 min on 2 shared CPU cores)
     python -m experiments.static_intersection smoke      # seconds; used by the tests
     python -m experiments.static_intersection paper      # thesis scale (GPU advised)
+    python -m experiments.static_intersection long --models RNN16_encoder RNN48 GRU3DilConvBias_48
     python -m experiments.static_intersection quick --models RNN16_encoder GRU3DilConv_16
 
 `quick` is NOT the thesis grid: 50 x 50 cells of 0.4 m (the same 20 x 20 m area at half the
@@ -21,8 +22,13 @@ the 2 CPU cores while one or two other training jobs shared them, in seconds: RN
 RNN48_encoder 1.71, RNN48 1.49, RNN48_split 0.68, GRU3_16_ker3 0.66, GRU3_16_ker5 1.09,
 GRU3_16_ker7 1.83, GRU3DilConv_16 0.65, GRU3DilConv_16_A 0.99, GRU3DilConvBias_16 0.79,
 GRU3DilConv_48 0.74, GRU3DilConvBias_48 0.84; hence 200 steps each (the whole quick run took
-43 min so shared; roughly half of that alone, judging by timing runs). In 200 steps the GRUs
-are close to converged, the sigmoid RNNs are not (their validation loss still falls steeply).
+43 min so shared; roughly half of that alone, judging by timing runs). 200 steps converge no
+model: trained on (`long`) until the validation loss stopped improving, GRU3DilConvBias_48 went
+from blanked F1 0.653 to 0.717 (best step 1050), RNN48 from 0.520 to 0.657 (1050) and
+RNN16_encoder from 0.101 to 0.604 (1300). `long` is `quick` with up to 1500 steps, so that a
+model stops on its validation loss (patience 3 x 50 steps) instead of the budget; data and
+trajectory are quick's, so it can start from quick's step-200 checkpoints copied into
+`checkpoints/static_intersection/long/`.
 
 Writes results/static_intersection/<preset>/metrics.json (SPEC section 7; curves
 `intersection/<model>`, `intersection/model_free_tracker`, `intersection/last_observed`) and the
@@ -143,6 +149,9 @@ class Config(tracking.TrainingFields):
                                      seq_len=self.seq_len)
 
 
+_QUICK = Config(preset="quick", grid_size=50, cell_size=0.4, n_train=300, n_val=16, n_test=100,
+                seq_len=20, steps=200, batch_size=2, optimizer="adam", learning_rate=3e-3,
+                grad_clip=1.0, eval_every=50, patience=3, ckpt_every=50, n_tune=40)
 PRESETS = {
     "smoke": ("Seconds: a 24 x 24 grid of 0.8 m, 8-frame sequences, two models, a few steps.",
               Config(preset="smoke", models=("RNN16_encoder", "GRU3DilConvBias_16"),
@@ -151,11 +160,10 @@ PRESETS = {
                      learning_rate=3e-3, eval_every=2, ckpt_every=2, n_tune=2,
                      static_map_steps=3, progress=False)),
     "quick": ("Default, ~25-45 min on 2 CPU cores: 50 x 50 cells of 0.4 m (the thesis area at "
-              "half resolution), one 10/10 period, 300 training sequences, Adam.",
-              Config(preset="quick", grid_size=50, cell_size=0.4, n_train=300, n_val=16,
-                     n_test=100, seq_len=20, steps=200, batch_size=2, optimizer="adam",
-                     learning_rate=3e-3, grad_clip=1.0, eval_every=50, patience=3,
-                     ckpt_every=50, n_tune=40)),
+              "half resolution), one 10/10 period, 300 training sequences, Adam.", _QUICK),
+    "long": ("The quick study trained on to early stopping (at most 1500 steps; 5-45 min per "
+             "model on 2 CPU cores, hours for all twelve: choose --models).",
+             dataclasses.replace(_QUICK, preset="long", steps=1500)),
     "paper": ("Thesis scale: 100 x 100 at 0.2 m, 40 frames (10/10 twice), 65 min train / 10 min "
               "test at 8 Hz, Adagrad 0.01, batch 1, early stopping.",
               Config(preset="paper")),

@@ -159,7 +159,7 @@ def train_and_select(cfg, tcfg: dt.TrackerConfig, data: dict, shown: np.ndarray,
         summaries.append({"run": run, "best_val_loss": fit.best_val, "best_step": fit.best_step,
                           "epochs_to_converge": fit.best_step * cfg.batch_size / n_train,
                           "steps_run": fit.steps_run, "stopped_early": fit.stopped_early,
-                          "train_wall_s": fit.wall_time})
+                          "train_wall_s": fit.wall_time, "resumed_from_step": fit.resumed_from})
         if best is None or (fit.best_val or np.inf) < (best.best_val or np.inf):
             best = fit
     return best.params, summaries
