@@ -110,3 +110,21 @@ def test_bad_inputs_raise_clear_errors(still):
         orb_features(np.zeros((10, 10, 3), np.uint8), EXACT)
     with pytest.raises(ValueError, match="octaves"):
         textures.fractal_noise(np.random.default_rng(0), (8, 8), octaves=0)
+
+
+def test_world_fingerprint_follows_layout_and_cache_key_follows_world():
+    from sims.teach_repeat.collect import CollectConfig
+    from sims.teach_repeat.world import add_hedge
+
+    def lawn(with_hedge):
+        world = open_lawn(np.random.default_rng(5), panorama_width=256)
+        if with_hedge:
+            add_hedge(world, np.random.default_rng(6), (0.0, 5.0), (4.0, 5.0), height=1.0, ppm=10.0)
+        return world
+
+    same, other = lawn(False), lawn(True)
+    assert lawn(False).fingerprint() == same.fingerprint() != other.fingerprint()
+    cfg = CollectConfig()
+    assert cfg.key("A", same) == cfg.key("A", lawn(False)) != cfg.key("A", other)
+    assert cfg.key("A", same) != cfg.key("B", same)
+

@@ -2,7 +2,9 @@
 
 `collect_route` renders a route's teach pass and its repeats at the thesis offsets, each run under
 its own seeded appearance, and caches the result as `.npz` under `cache_dir` (keyed by a hash of
-everything that determines it), because rendering is the slow part of the experiment.
+everything that determines it: the configuration, `CACHE_VERSION` for the renderer and localiser
+code, and the world's fingerprint for its layout and textures), because rendering is the slow part
+of the experiment.
 `vocabulary_descriptors` drives the third route once and returns all its ORB descriptors.
 """
 
@@ -22,7 +24,7 @@ from sims.teach_repeat.renderer import Camera
 from sims.teach_repeat.routes import OFFSETS, ROUTES, Controller, sample_route
 from sims.teach_repeat.world import World
 
-CACHE_VERSION = 8  # bump when the simulator changes what a configuration renders
+CACHE_VERSION = 9  # bump when the simulator changes what a configuration renders
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,10 +52,12 @@ class CollectConfig:
     def variability_of(self, route: str) -> float:
         return dict(self.variability).get(route, 1.0)
 
-    def key(self, route: str) -> str:
-        """Cache key of one route's data: everything but the other routes' variability."""
+    def key(self, route: str, world: World | None = None) -> str:
+        """Cache key of one route's data: everything but the other routes' variability, and the
+        fingerprint of `world` (built from `world_seed` when None)."""
         shared = dataclasses.replace(self, variability=())
-        text = f"v{CACHE_VERSION}/{route}/{self.variability_of(route)}/{shared!r}"
+        text = (f"v{CACHE_VERSION}/{route}/{self.variability_of(route)}/{shared!r}/"
+                f"{_world(self, world).fingerprint()}")
         return hashlib.sha1(text.encode()).hexdigest()[:16]
 
 
@@ -77,10 +81,10 @@ def collect_route(route: str, cfg: CollectConfig, *, cache_dir: Path | None = No
     """Teach map and repeat runs (one per offset, in `cfg.offsets` order) of route 'A' or 'B'."""
     if route not in ROUTES:
         raise ValueError(f"route must be one of {sorted(ROUTES)}, got {route!r}")
-    file = None if cache_dir is None else Path(cache_dir) / f"route{route}_{cfg.key(route)}.npz"
+    world = _world(cfg, world)
+    file = None if cache_dir is None else Path(cache_dir) / f"route{route}_{cfg.key(route, world)}.npz"
     if file is not None and file.exists():
         return runs.load(file)
-    world = _world(cfg, world)
     path = sample_route(ROUTES[route])
     scene, seed = run_scene(route, 0, cfg, world)
     taught = runs.teach(scene, cfg.camera, path, cfg.keyframe_spacing, cfg.localiser, seed=seed)
@@ -101,11 +105,12 @@ def vocabulary_descriptors(cfg: CollectConfig, *, route: str = "C", cache_dir: P
                            world: World | None = None) -> tuple[np.ndarray, np.ndarray]:
     """All ORB descriptors `(F, 32)` uint8 of one teach pass along the vocabulary route, and the
     offsets `(N + 1,)` of its N images' descriptors (image k owns `start[k]:start[k + 1]`)."""
-    file = None if cache_dir is None else Path(cache_dir) / f"vocab{route}_{cfg.key(route)}.npz"
+    world = _world(cfg, world)
+    file = None if cache_dir is None else Path(cache_dir) / f"vocab{route}_{cfg.key(route, world)}.npz"
     if file is not None and file.exists():
         with np.load(file) as z:
             return z["descriptors"], z["start"]
-    scene, seed = run_scene(route, 0, cfg, _world(cfg, world))
+    scene, seed = run_scene(route, 0, cfg, world)
     taught = runs.teach(scene, cfg.camera, sample_route(ROUTES[route]), cfg.keyframe_spacing * 2,
                         cfg.localiser, seed=seed)
     if file is not None:

@@ -9,6 +9,7 @@ Coordinates follow `routes.py`: x east, y north, z up, metres.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 
 import cv2
 import numpy as np
@@ -86,6 +87,26 @@ class World:
                 o = origin + (i / nu) * u_axis + (j / nv) * v_axis
                 rect = (w * i / nu, h * j / nv, w * (i + 1) / nu, h * (j + 1) / nv)
                 self.surfaces.append(Surface(o, u_axis / nu, v_axis / nv, key, rect, KIND[kind]))
+
+    def fingerprint(self) -> str:
+        """A short hash of the world's geometry and textures, for keying caches of its renders.
+
+        Hashes every quad and a subsampled copy of every texture, the lawn and the treeline, so an
+        edit of the layout code changes the key even when no version number was bumped.
+        """
+        h = hashlib.sha1()
+        if self.surfaces:
+            c = self.compiled()
+            for a in (c.origin, c.u_axis, c.v_axis, c.rect, c.kind):
+                h.update(np.ascontiguousarray(a).tobytes())
+        for key in sorted(self.textures):
+            h.update(key.encode())
+            h.update(np.ascontiguousarray(self.textures[key].levels[0][::5, ::5]).tobytes())
+        for a in (self.grass, self.patches, self.treeline):
+            if a is not None:
+                h.update(np.ascontiguousarray(a).tobytes())
+        h.update(",".join(sorted(self.foliage)).encode())
+        return h.hexdigest()[:16]
 
     def compiled(self) -> "CompiledSurfaces":
         """Arrays of all quads for the renderer, rebuilt when surfaces were added."""
