@@ -128,3 +128,25 @@ def test_world_fingerprint_follows_layout_and_cache_key_follows_world():
     assert cfg.key("A", same) == cfg.key("A", lawn(False)) != cfg.key("A", other)
     assert cfg.key("A", same) != cfg.key("B", same)
 
+
+def test_park_areas_draw_from_their_own_random_streams(monkeypatch):
+    """Editing one area's layout leaves the other areas' quads and textures as they were."""
+    from sims.teach_repeat import park
+
+    def b_textures(world):
+        return {k: v.levels[-1].tobytes() for k, v in world.textures.items() if "B" in k}
+
+    def tagged(area, tag):  # name the textures an area adds after it, to compare them across builds
+        def run(world, rng):
+            before = set(world.textures)
+            area(world, rng)
+            for k in set(world.textures) - before:
+                world.textures[f"{tag}:{k}"] = world.textures.pop(k)
+        return run
+
+    monkeypatch.setattr(park, "_area_b", tagged(park._area_b, "B"))
+    base = park.build_park(0, n_far_trees=0, panorama_width=256)
+    original_a = park._area_a
+    monkeypatch.setattr(park, "_area_a", lambda world, rng: (original_a(world, rng), rng.random(1000)))
+    edited = park.build_park(0, n_far_trees=0, panorama_width=256)
+    assert b_textures(base) and b_textures(base) == b_textures(edited)

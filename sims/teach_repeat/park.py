@@ -19,7 +19,8 @@ Scenario II worse (0.66 against 0.73), so they stay at 6-9 m.
   out of stereo range of A and B.
 
 Objects are placed by arc length `s` and lateral offset (right +) along their route, so the layout
-stays attached to the routes if these are edited. Scattered far trees dress every horizon.
+stays attached to the routes if these are edited. Scattered far trees dress every horizon. Each
+area draws from its own random stream, so editing one area leaves the others' textures unchanged.
 """
 
 from __future__ import annotations
@@ -126,10 +127,9 @@ def open_lawn(rng: np.random.Generator, *, seed: int = 0, panorama_width: int = 
 
 def build_park(seed: int = 0, *, n_far_trees: int = 80, panorama_width: int = 2048) -> World:
     """Builds the whole park from one seed (a few seconds, mostly textures)."""
-    rng = np.random.default_rng(seed)
-    world = open_lawn(rng, seed=seed, panorama_width=panorama_width)
-    _area_a(world, rng)
-    _area_b(world, rng)
-    _area_c(world, rng)
-    _far_trees(world, rng, n_far_trees)
+    world = open_lawn(np.random.default_rng(seed), seed=seed, panorama_width=panorama_width)
+    # one random stream per area, so that editing one area's layout leaves the others' textures as they were
+    for k, area in enumerate((_area_a, _area_b, _area_c)):
+        area(world, np.random.default_rng([seed, k + 1]))
+    _far_trees(world, np.random.default_rng([seed, 4]), n_far_trees)
     return world
