@@ -5,7 +5,12 @@ and test; BoW vs the distance-along-path baseline DAP), II (train A, test B) and
 test A), plus a model without appearance (x = [d, c]); Figs 3.6 and 3.9-3.11 (localisation
 quality along the routes); and the envelope as a 2D cost map (mean and std) around both routes.
 
-    python -m experiments.localisation quick      # ~12 min on 2 cores (renders, then caches them)
+One deviation from the thesis: by default the GP is fitted to sqrt(y), not to the count y, and its
+prediction is squared back (`target_transform`, `to_counts`; `--target count` fits y as the
+thesis does). Table 3.1's F1 is unchanged in meaning: a place counts as localised when the
+predicted count is at least 25.
+
+    python -m experiments.localisation quick      # ~4 min on one core when nothing is cached
     python -m experiments.localisation smoke      # seconds, tiny images (used by the tests)
     python -m experiments.localisation paper      # denser repeats, larger vocabulary
 
@@ -60,6 +65,7 @@ class Config:
     threshold: float = 25.0  # matched landmarks for "localised"
     kernel: Literal["matern32", "matern52", "sqexp"] = "matern32"
     prior_mean: Literal["zero", "constant"] = "zero"  # zero: the thesis's zero-mean GP
+    target: Literal["sqrt", "count"] = "sqrt"  # GP on sqrt(y) (see target_transform) or on y (thesis)
     restarts: int = 8  # GP hyperparameter restarts
     optimise: bool = True  # maximise the marginal likelihood; False: condition at a data-driven guess
     max_train: int = 500  # training points per GP (a seeded subset beyond this)
@@ -95,7 +101,7 @@ PRESETS = {
         preset="smoke", image_width=160, image_height=120, focal_px=125.0, n_features=150,
         keyframe_spacing=4.0, repeat_spacing=4.0, n_far_trees=10, n_words=16, vocab_iterations=4,
         restarts=1, optimise=False, costmap_cell=1.0)),
-    "quick": ("default, ~12 min on 2 cores", Config()),
+    "quick": ("default, ~4 min on one core (renders, then caches them)", Config()),
     "paper": ("repeat frames every 0.5 m, 256 words, 16 restarts", Config(
         preset="paper", repeat_spacing=0.5, n_words=256, restarts=16, max_train=3000)),
 }
@@ -163,10 +169,41 @@ def guess_params(x: np.ndarray, y: np.ndarray, sizes: tuple[int, ...]) -> gpenv.
     return gpenv.GPParams(np.array(ls), np.float64(scale), np.float64(scale / 3))
 
 
+def target_transform(y: np.ndarray, target: str) -> np.ndarray:
+    """What the GP is fitted to: `sqrt(y)` for target "sqrt", `y` itself for "count".
+
+    Why sqrt: the inlier count is a count whose spread across repeats grows with its level. On the
+    quick data, at one keyframe the 7 repeats of Route A differ by a median std of 5 matches where
+    the mean is below 15 and by 22 where it is above 100, while the std of sqrt(y) stays within
+    0.6-1.3 at every level (the variance-stabilising transform of Poisson-like counts). A GP has
+    one noise variance, so fitted to y it spends it on the facades' large counts and treats the
+    differences near the 25-match threshold as noise; on sqrt(y) the scale is even. The thesis fits
+    y directly; `target="count"` does that.
+    """
+    if target == "sqrt":
+        return np.sqrt(np.maximum(y, 0.0))
+    if target == "count":
+        return np.asarray(y, np.float64)
+    raise ValueError(f"target must be 'sqrt' or 'count', got {target!r}")
+
+
+def to_counts(mean: np.ndarray, std: np.ndarray, target: str) -> tuple[np.ndarray, np.ndarray]:
+    """Predictive mean `(Q,)` and std `(Q,)` of the GP in matches.
+
+    For "sqrt" the GP predicts z = sqrt(y) ~ N(mean, std^2); the point prediction is the median
+    max(mean, 0)^2 (so y >= 25 exactly when the predicted z >= 5), and the std is that of z^2,
+    sqrt(4 mean^2 std^2 + 2 std^4).
+    """
+    if target == "count":
+        return mean, std
+    return np.maximum(mean, 0.0) ** 2, np.sqrt(4 * mean**2 * std**2 + 2 * std**4)
+
+
 def fit_model(model: str, train: RouteData, cfg: Config) -> gpenv.FittedGP:
-    """The zero-mean (thesis) or constant-mean Matern GP of one model, fitted on `train`."""
+    """The zero-mean (thesis) or constant-mean Matern GP of one model, fitted on `train`'s
+    transformed targets (`target_transform`)."""
     x, sizes = train.inputs(model)
-    y = train.y
+    y = target_transform(train.y, cfg.target)
     if len(y) > cfg.max_train:
         keep = np.sort(np.random.default_rng(cfg.seed).choice(len(y), cfg.max_train, replace=False))
         x, y = x[keep], y[keep]
@@ -183,12 +220,13 @@ def scenario(train: RouteData, test: RouteData, models: tuple[str, ...], cfg: Co
     for model in models:
         fitted = fit_model(model, train, cfg)
         pred = gpenv.predict(fitted, test.inputs(model)[0])
-        scores = f1_score(test.y, pred.mean, cfg.threshold)
-        scores["rmse"] = float(np.sqrt(np.mean((pred.mean - test.y) ** 2)))
+        mean, std = to_counts(pred.mean, pred.std_noisy, cfg.target)
+        scores = f1_score(test.y, mean, cfg.threshold)
+        scores["rmse"] = float(np.sqrt(np.mean((mean - test.y) ** 2)))
         hyper = {f"l_{k}": v for k, v in fitted.lengthscales_by_block().items()}
+        # signal and noise std in the units of the fitted target (sqrt of matches for "sqrt")
         hyper.update(signal_std=float(fitted.params.signal_std), noise_std=float(fitted.params.noise_std))
-        out[model] = {"scores": scores, "mean": pred.mean, "std": pred.std_noisy, "fitted": fitted,
-                      "hyper": hyper}
+        out[model] = {"scores": scores, "mean": mean, "std": std, "fitted": fitted, "hyper": hyper}
     return out
 
 
@@ -201,10 +239,29 @@ def match_statistics(data: RouteData, taught_length: float) -> dict[str, float]:
             "landmarks_per_keyframe": float(np.mean(data.n_landmarks))}
 
 
-def _predictor(fitted):
+def repeat_spread(data: RouteData, edges=(0, 15, 40, 100, np.inf)) -> dict[str, dict[str, float]]:
+    """Spread of y across the repeats at one keyframe, by the keyframe's mean count.
+
+    For each band `[lo, hi)` of the mean of y over the repeat frames of a keyframe: the median over
+    those keyframes of the std of y and of the std of sqrt(y) (what `target_transform` rests on).
+    """
+    ks = np.unique(data.keyframe)
+    groups = [data.y[data.keyframe == k] for k in ks]
+    mean = np.array([g.mean() for g in groups])
+    out = {}
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        sel = np.nonzero((mean >= lo) & (mean < hi))[0]
+        if len(sel):
+            out[f"mean_{lo}_{hi}"] = {"keyframes": int(len(sel)),
+                                      "std_y": float(np.median([groups[i].std() for i in sel])),
+                                      "std_sqrt_y": float(np.median([np.sqrt(groups[i]).std() for i in sel]))}
+    return out
+
+
+def _predictor(fitted, target: str):
     def predict(x):
         p = gpenv.predict(fitted, x)
-        return p.mean, p.std_noisy
+        return to_counts(p.mean, p.std_noisy, target)
     return predict
 
 
@@ -228,6 +285,7 @@ def main(cfg: Config, command: str | None = None) -> dict:
         raw[name] = (taught, repeats)
         data[name] = route_data(name, taught, repeats, vocab, cfg.use_idf)
         stats[f"route_{name}"] = match_statistics(data[name], ROUTES[name].length)
+        stats[f"route_{name}"]["repeat_spread"] = repeat_spread(data[name])
         say(f"route {name}: {stats[f'route_{name}']}")
     render_s = time.perf_counter() - t0
     train_I = np.isin(data["A"].offset, cfg.train_offsets)
@@ -240,10 +298,10 @@ def main(cfg: Config, command: str | None = None) -> dict:
     tests = {"scenario_I": data["A"].subset(~train_I), "scenario_II": data["B"], "scenario_III": data["A"]}
     for sc, res in results.items():
         say(f"{sc}: " + ", ".join(f"{m} F1={r['scores']['f1']:.3f}" for m, r in res.items()))
-    maps = {"A": costmap.envelope_costmap(_predictor(results["scenario_I"]["bow"]["fitted"]), data["A"].path,
+    maps = {"A": costmap.envelope_costmap(_predictor(results["scenario_I"]["bow"]["fitted"], cfg.target), data["A"].path,
                                           data["A"].keyframe_s, keyframe_bow=data["A"].keyframe_bow,
                                           cell_size=cfg.costmap_cell, max_offset=cfg.costmap_max_offset),
-            "B": costmap.envelope_costmap(_predictor(results["scenario_II"]["bow"]["fitted"]), data["B"].path,
+            "B": costmap.envelope_costmap(_predictor(results["scenario_II"]["bow"]["fitted"], cfg.target), data["B"].path,
                                           data["B"].keyframe_s, keyframe_bow=data["B"].keyframe_bow,
                                           cell_size=cfg.costmap_cell, max_offset=cfg.costmap_max_offset)}
     if cfg.figures:
@@ -311,6 +369,8 @@ def _tables(results, stats, vocab, n_desc, maps, render_s, cfg) -> dict:
         "match_statistics": stats,
         "vocabulary": {"route_C": {"n_words": vocab.size, "n_descriptors": n_desc,
                                    "length_m": ROUTES["C"].length, "tf_idf": cfg.use_idf}},
+        "gp": {"target": cfg.target, "kernel": cfg.kernel, "prior_mean": cfg.prior_mean,
+               "restarts": cfg.restarts, "max_train": cfg.max_train},
         "hyperparameters": {f"{sc}/{m}": r["hyper"] for sc, res in results.items() for m, r in res.items()},
         "costmap": {f"route_{k}": {"cell_size_m": m.cell_size, "rows": m.shape[0], "cols": m.shape[1],
                                    "origin_x": m.origin[0], "origin_y": m.origin[1],

@@ -109,3 +109,39 @@ def test_smoke_run_writes_metrics(tmp_path):
     assert all(0.0 <= v <= 1.0 for row in f1.values() for v in row.values())
     assert saved["tables"]["thesis"]["scenario_I"]["bow"] == 0.949
     assert saved["tables"]["vocabulary"]["route_C"]["n_words"] == cfg.n_words
+
+
+def test_sqrt_target_round_trips_and_keeps_the_threshold():
+    y = np.array([0.0, 4.0, 24.0, 25.0, 26.0, 300.0])
+    z = localisation.target_transform(y, "sqrt")
+    np.testing.assert_allclose(z, [0, 2, np.sqrt(24), 5, np.sqrt(26), np.sqrt(300)])
+    mean, std = localisation.to_counts(z, np.zeros_like(z), "sqrt")
+    np.testing.assert_allclose(mean, y)
+    assert np.all(std == 0)
+    assert list(mean >= 25) == list(z >= 5)
+    # a negative predicted sqrt is no localisation; the std is that of the square of N(m, s^2)
+    m, s = np.array([-1.0, 3.0]), np.array([0.5, 0.8])
+    mean, std = localisation.to_counts(m, s, "sqrt")
+    assert mean[0] == 0 and mean[1] == 9.0
+    draws = np.random.default_rng(0).normal(m[1], s[1], 400_000) ** 2
+    np.testing.assert_allclose(std[1], draws.std(), rtol=0.01)
+    np.testing.assert_array_equal(localisation.target_transform(y, "count"), y)
+    assert localisation.to_counts(m, s, "count") == (m, s)
+    with pytest.raises(ValueError, match="target"):
+        localisation.target_transform(y, "log")
+
+
+def test_repeat_spread_bands_keyframes_by_their_mean_count():
+    # keyframe 0: counts 4 and 6 (mean 5), keyframe 1: 100 and 144 (mean 122)
+    data = dataclasses.replace(_tiny_route(), keyframe=np.array([0, 0, 1, 1]), y=np.array([4.0, 6.0, 100.0, 144.0]))
+    spread = localisation.repeat_spread(data, edges=(0, 15, np.inf))
+    assert spread["mean_0_15"] == {"keyframes": 1, "std_y": 1.0, "std_sqrt_y": pytest.approx((np.sqrt(6) - 2) / 2)}
+    assert spread["mean_15_inf"] == {"keyframes": 1, "std_y": 22.0, "std_sqrt_y": 1.0}
+
+
+def _tiny_route():
+    path = features.PathSpline.fit(np.stack([np.arange(6.0), np.zeros(6)], 1))
+    n = 4
+    return localisation.RouteData("T", path, np.array([0.0, 2.0]), np.full((2, 3), 1 / 3), np.array([10, 10]),
+                                  np.zeros((n, 2)), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n),
+                                  np.zeros(n, int), np.zeros(n))
