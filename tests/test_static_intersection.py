@@ -86,3 +86,17 @@ def test_cli_rejects_bad_values(args, match, capsys):
 def test_cli_default_preset_is_quick():
     cfg = results.preset_cli(si_exp.PRESETS, "quick", "doc", args=["--steps", "7"])
     assert cfg.preset == "quick" and cfg.steps == 7 and cfg.grid_size == 50
+
+
+def test_long_preset_continues_quick_trajectory():
+    """`long` may resume quick's checkpoints: it must differ from quick only in name and steps,
+    and the training config it builds must agree on every field a checkpoint is keyed by."""
+    import dataclasses
+
+    from dtrack import train
+    quick, long = si_exp.PRESETS["quick"][1], si_exp.PRESETS["long"][1]
+    diff = {f.name for f in dataclasses.fields(quick)
+            if getattr(quick, f.name) != getattr(long, f.name)}
+    assert diff == {"preset", "steps"} and long.steps > quick.steps
+    tq, tl = quick.train_config(0), long.train_config(0)
+    assert all(getattr(tq, f) == getattr(tl, f) for f in train._TRAJECTORY_FIELDS)
