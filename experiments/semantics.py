@@ -36,7 +36,7 @@ import jax
 import numpy as np
 
 from dtrack import filter as dt
-from dtrack import metrics, semantic, train
+from dtrack import metrics, semantic
 from experiments import figures, moving_sensor, results, tracking
 from experiments import static_intersection as si_exp
 
@@ -48,7 +48,11 @@ CLASS_COLOURS = ["#7f7f7f", "#2ca02c", "#ff7f0e", "#1f77b4"]  # background, ped.
 
 
 @dataclass(frozen=True)
-class Config:
+class Config(tracking.OptimiserFields):
+    """The optimiser fields train every head (the no-pre-training network too); `ms_steps` and
+    `ms_batch_size` replace two of them for the 5.5 decoder. Trackers are read from the
+    checkpoints of their own experiments under `ckpt_root`."""
+
     preset: str = "quick"
     """Name of the preset; results go to <out>/semantics/<preset>/."""
     trackers: str = "quick"
@@ -75,6 +79,8 @@ class Config:
     """Steps between validation passes."""
     patience: int = 4
     """Validation passes without improvement before early stopping."""
+    ckpt_every: int = 50
+    """Steps between orbax checkpoints of a head."""
     ms_n_train: int = 200
     """5.5: Dataset 2 training sequences for the decoder (from moving_sensor's training split)."""
     ms_n_val: int = 40
@@ -85,17 +91,11 @@ class Config:
     """5.5: maximum optimiser steps of the decoder."""
     ms_batch_size: int = 4
     """5.5: sequences per step."""
-    out: str = "results"
-    """Root folder of the results."""
-    ckpt_root: str = "checkpoints"
-    """Root folder of the checkpoints (trackers are read from their experiments' folders)."""
-    progress: bool = True
-    """Show progress bars."""
 
     def __post_init__(self):
-        for name in ("n_label_train", "n_label_val", "n_label_test", "steps", "batch_size",
-                     "eval_every", "patience", "ms_n_train", "ms_n_val", "ms_n_test",
-                     "ms_steps", "ms_batch_size"):
+        super().__post_init__()
+        for name in ("n_label_train", "n_label_val", "n_label_test", "patience", "ms_n_train",
+                     "ms_n_val", "ms_n_test", "ms_steps", "ms_batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got "
                                  f"{getattr(self, name)}")
@@ -126,18 +126,13 @@ class Config:
         return dataclasses.replace(moving_sensor.PRESETS[self.ms_preset][1], out=self.out,
                                    ckpt_root=self.ckpt_root, progress=self.progress)
 
-    def train_config(self, steps: int, batch_size: int) -> train.TrainConfig:
-        return train.TrainConfig(steps=steps, batch_size=batch_size, optimizer=self.optimizer,
-                                 learning_rate=self.learning_rate, grad_clip=self.grad_clip,
-                                 eval_every=self.eval_every, patience=self.patience,
-                                 ckpt_every=self.eval_every, log_every=min(50, self.eval_every))
-
 
 PRESETS = {
     "smoke": ("Seconds: the smoke trackers, a few sequences and steps.",
               Config(preset="smoke", trackers="smoke", ms_preset="smoke", n_label_train=4,
-                     n_label_val=2, n_label_test=2, steps=3, eval_every=2, ms_n_train=4,
-                     ms_n_val=2, ms_n_test=3, ms_steps=3, ms_batch_size=2, progress=False)),
+                     n_label_val=2, n_label_test=2, steps=3, eval_every=2, ckpt_every=2,
+                     ms_n_train=4, ms_n_val=2, ms_n_test=3, ms_steps=3, ms_batch_size=2,
+                     progress=False)),
     "quick": ("Default, ~15-35 min on 2 CPU cores: quick trackers, 1000 / 400 labelled scans, "
               "Adam.", Config(preset="quick")),
     "paper": ("Thesis scale: 1000 / 400 labelled scans of 40 frames, Adagrad 0.01, batch 1; 5.5 "
@@ -145,7 +140,7 @@ PRESETS = {
               Config(preset="paper", trackers="paper", ms_preset="paper", n_label_train=25,
                      n_label_val=10, n_label_test=10, steps=100000, batch_size=1,
                      optimizer="adagrad", learning_rate=0.01, grad_clip=None, eval_every=1000,
-                     patience=10, ms_n_train=800, ms_n_val=100, ms_n_test=200,
+                     ckpt_every=1000, patience=10, ms_n_train=800, ms_n_val=100, ms_n_test=200,
                      ms_steps=160000, ms_batch_size=1)),
 }
 
@@ -229,7 +224,7 @@ def fit_head(cfg: Config, name: str, tcfg, tracker, head, splits, shown, *, weig
     """Train one head (frozen pre-trained tracker, or the whole network from scratch)."""
     cached = ({s: hidden_states(tcfg, tracker, splits[s], shown) for s in ("train", "val")}
               if pretrained else None)
-    tc = cfg.train_config(steps or cfg.steps, batch_size or cfg.batch_size)
+    tc = cfg.optimiser_config(steps=steps, batch_size=batch_size)
     ckpt = (pathlib.Path(cfg.ckpt_root) / EXPERIMENT / cfg.preset / name).resolve()
     params, fit = semantic.train_head(
         jax.random.key(0), tcfg, head, tracker, batches(splits, shown, cached),

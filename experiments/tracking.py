@@ -25,18 +25,11 @@ INT8_FIELDS = ("classes",)  # per-cell class codes of a simulator
 
 
 @dataclass(frozen=True)
-class TrainingFields:
-    """The training fields every tracking experiment's `Config` shares (it subclasses this and
-    redeclares a field to change its default). Defaults are the thesis's schedule: Adagrad 0.01,
-    batch 1, early stopping on the validation loss."""
+class OptimiserFields:
+    """The optimiser, validation, checkpoint and output fields of every training experiment's
+    `Config` (it subclasses this and redeclares a field to change its default). Defaults are the
+    thesis's schedule: Adagrad 0.01, batch 1, early stopping on the validation loss."""
 
-    runs: int = 1
-    """Independent initialisations per model; the run with the best validation loss is
-    evaluated and every run is listed in the tables."""
-    data_seed: int = 0
-    """Seed of the simulated datasets (train/val/test keys never overlap)."""
-    init_seed: int = 0
-    """Run r initialises with key(init_seed + r) and shuffles with seed init_seed + r."""
     steps: int = 20000
     """Maximum optimiser steps per run."""
     batch_size: int = 1
@@ -61,18 +54,43 @@ class TrainingFields:
     """Show a progress bar with loss and ETA."""
 
     def __post_init__(self):
-        for name in ("runs", "steps", "batch_size", "eval_every", "ckpt_every"):
+        for name in ("steps", "batch_size", "eval_every", "ckpt_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got "
                                  f"{getattr(self, name)}")
 
-    def train_config(self, run: int) -> train.TrainConfig:
-        """`dtrack.train.TrainConfig` of run `run` (its shuffling seed is init_seed + run)."""
-        return train.TrainConfig(steps=self.steps, batch_size=self.batch_size,
+    def optimiser_config(self, *, seed: int = 0, steps: int | None = None,
+                         batch_size: int | None = None) -> train.TrainConfig:
+        """`dtrack.train.TrainConfig` of these fields; `steps` / `batch_size` replace the
+        fields' values where given (an experiment with a second training stage)."""
+        return train.TrainConfig(steps=steps or self.steps,
+                                 batch_size=batch_size or self.batch_size,
                                  optimizer=self.optimizer, learning_rate=self.learning_rate,
                                  grad_clip=self.grad_clip, eval_every=self.eval_every,
                                  patience=self.patience, ckpt_every=self.ckpt_every,
-                                 log_every=min(50, self.eval_every), seed=self.init_seed + run)
+                                 log_every=min(50, self.eval_every), seed=seed)
+
+
+@dataclass(frozen=True)
+class TrainingFields(OptimiserFields):
+    """`OptimiserFields` plus the seeds and run count of the tracking experiments."""
+
+    runs: int = 1
+    """Independent initialisations per model; the run with the best validation loss is
+    evaluated and every run is listed in the tables."""
+    data_seed: int = 0
+    """Seed of the simulated datasets (train/val/test keys never overlap)."""
+    init_seed: int = 0
+    """Run r initialises with key(init_seed + r) and shuffles with seed init_seed + r."""
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.runs < 1:
+            raise ValueError(f"--runs must be >= 1, got {self.runs}")
+
+    def train_config(self, run: int) -> train.TrainConfig:
+        """`dtrack.train.TrainConfig` of run `run` (its shuffling seed is init_seed + run)."""
+        return self.optimiser_config(seed=self.init_seed + run)
 
 
 def padded_chunks(n: int, chunk: int):
