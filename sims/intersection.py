@@ -30,10 +30,15 @@ at the junction centre, X north, Y east, heading clockwise from north, docs/conv
   walk in on one of the eight pavement strips at a random lateral offset, then go straight
   (crossing the road ahead on its zebra), round the corner, or cross the road beside them on its
   zebra (p 0.4, 0.3, 0.3), and walk out.
-- Sizes and speeds (per class, desired speed uniform per agent): pedestrian radius 0.3 m,
-  1.1-1.7 m/s; cyclist 1.8 x 0.6 m (a bicycle is 1.7-1.8 m long; 0.9 m would be half of one),
-  4-5.5 m/s; car 4.5 x 1.8 m, 6-10 m/s; bus 11 x 2.5 m, 5-8 m/s. Vehicles slow for turns (lateral
-  acceleration <= 2 m/s^2).
+- Sizes and speeds, drawn per agent (uniform): pedestrian a circle of diameter 0.45-0.75 m (the
+  torso, arms and bags a laser at waist height cuts), walking 1.1-1.7 m/s, and one in ten
+  (`ped_p_run`) running or hurrying across at 2.5-3.5 m/s; cyclist 1.65-1.95 x 0.5-0.7 m (a bicycle
+  is 1.7-1.8 m long), 2.5-6.5 m/s; car 3.6-5.2 x 1.65-1.95 m (small hatchback to estate), 6-10 m/s;
+  bus 10-12 x 2.45-2.55 m, 5-8 m/s. Vehicles slow for turns (lateral acceleration <= 2 m/s^2).
+  The overlaps are the thesis's own observations (4.3.5): cyclists "cycle more slowly, thus
+  exhibiting the behaviour of a pedestrian" and "some pedestrians were observed to run across
+  the scene"; with one size per class (`IntersectionParams.ideal()`, the first version of this
+  junction) a class could be read off a single scan's footprint.
 - Stopping and starting: a fixed-time signal gives the N/S arms `green` 18 s, then `intergreen`
   4 s of all-red, then the E/W arms 18 s and 4 s all-red (random cycle offset per sequence).
   Vehicles and cyclists stop at a line 1 m before the zebra while their arm has red or while the
@@ -64,11 +69,26 @@ at the junction centre, X north, Y east, heading clockwise from north, docs/conv
   footprint's boundary and, with pure centre inclusion (margin 0), only ~47% of the cells holding
   a return have their centre inside; a margin of half a cell diagonal (0.707) puts all of them in
   `target` but adds a one-cell rim the laser never marks (1.6% of visible free cells are then
-  `target`). The default 0.5 sits between: ~96-98% of observed occupied cells are `target`, 0.7%
-  of visible free cells are, and objects grow by at most one cell. Labels come from the same
-  covers (the highest class wins where shapes overlap), so `classes > 0` exactly where `target`.
+  `target`). The default 0.5 sits between: with an ideal laser ~96-98% of observed occupied
+  cells are `target`, 0.7% of visible free cells are, and objects grow by at most one cell.
+  Labels come from the same covers (the highest class wins where shapes overlap), so
+  `classes > 0` exactly where `target`.
 - `dynamic` marks the cells of agents faster than `moving_speed` (0.25 m/s); stopped cars and
   standing pedestrians are static, as in the thesis.
+- Laser: a real single-echo scanner, not an ideal ray caster (`sims.lidar.imperfect`, drawn per
+  frame from the step's key). Range noise of std 3 cm (UTM-30LX: +-30 mm up to 10 m); dropouts,
+  a beam that returns nothing and so reads as free space up to 30 m, with probability 0.1 on cars
+  and buses (dark or glossy paint and glass scatter the beam away) and 0.01 elsewhere; and mixed
+  pixels: a beam on the silhouette edge of an object, whose neighbour reads more than 0.5 m
+  further, returns with probability 0.3 a range uniformly between the two surfaces, a point in
+  the air behind the edge (the veiling effect of single-echo scanners). These rates are typical
+  orders of magnitude, not a calibration of the thesis's sensor. They change what a frame shows,
+  not the labels: on the 6 sequences of tests/test_intersection.py, 94% of returns lie on an
+  object instead of 97%, and 4.8% of visible free cells inside one instead of 2.2%. They matter
+  for the comparison of chapter 4: a pipeline that copies or clusters the last scan carries each
+  spurious or missing return forward, while a learned filter predicts the expected observation.
+  `IntersectionParams.ideal()` switches them off, with the one-size agents, and reproduces the
+  first version of this junction bit for bit.
 
 Speed (measured on 2 shared CPU cores, jax 0.10): `sample_batch` of 8 sequences x 40 frames at
 100 x 100 (240 burn-in steps each) takes 2.4-2.6 s after a compile of about 11 s.
@@ -86,7 +106,7 @@ from flax import struct
 
 from sims import geometry
 from sims.geometry import GridConfig
-from sims.lidar import LidarConfig, Scene, rasterise, scan
+from sims.lidar import LidarConfig, Scene, imperfect, rasterise, scan_with_hits
 
 # Class labels of `classes` (per cell) and of agent kinds.
 BACKGROUND, STATIC, PEDESTRIAN, CYCLIST, VEHICLE = 0, 1, 2, 3, 4
@@ -153,10 +173,15 @@ class IntersectionParams:
     stop_gap: float = 1.0  # stop line to zebra
     vehicle_offset: float = 1.75  # lane centre to road centreline, cars and buses
     cyclist_offset: float = 3.1
-    length: tuple = (0.6, 1.8, 4.5, 11.0)  # a pedestrian is a circle of diameter length = width
+    length: tuple = (0.6, 1.8, 4.4, 11.0)  # a pedestrian is a circle of diameter length = width
     width: tuple = (0.6, 0.6, 1.8, 2.5)
-    speed_min: tuple = (1.1, 4.0, 6.0, 5.0)
-    speed_max: tuple = (1.7, 5.5, 10.0, 8.0)
+    length_spread: tuple = (0.15, 0.15, 0.8, 1.0)  # per agent, uniform in length +- spread
+    width_spread: tuple = (0.15, 0.1, 0.15, 0.05)  # (pedestrians: the length draw, a circle)
+    speed_min: tuple = (1.1, 2.5, 6.0, 5.0)
+    speed_max: tuple = (1.7, 6.5, 10.0, 8.0)
+    ped_p_run: float = 0.1  # pedestrians who run (or hurry across) instead of walking
+    run_min: float = 2.5
+    run_max: float = 3.5
     accel: tuple = (1.0, 1.0, 2.0, 1.2)
     decel: tuple = (1.5, 2.0, 3.0, 2.0)  # comfortable braking
     max_decel: float = 6.0
@@ -177,6 +202,22 @@ class IntersectionParams:
     ghost_s: float = 3.0
     moving_speed: float = 0.25  # slower agents are labelled static
     truth_margin: float = 0.5  # cells; see the module note on ground truth
+    # The laser's imperfections (module note "Laser"; all zero: an ideal scanner).
+    range_noise: float = 0.03  # m, std of the range error (UTM-30LX: +-30 mm up to 10 m)
+    drop_vehicle: float = 0.1  # probability that a beam on a car or bus returns nothing
+    drop_other: float = 0.01  # the same on anything else
+    p_mixed: float = 0.3  # probability of a mixed return on a beam at a depth edge
+    edge_gap: float = 0.5  # m; a beam is at an edge when its neighbour reads this much further
+
+    @classmethod
+    def ideal(cls) -> "IntersectionParams":
+        """The junction before per-agent sizes, runners, slow cyclists and laser artefacts:
+        one size and speed range per class, an ideal scanner (what `static_intersection
+        long` was trained on; same random streams, so the same traffic otherwise)."""
+        return cls(length=(0.6, 1.8, 4.5, 11.0), length_spread=(0.0,) * 4,
+                   width_spread=(0.0,) * 4, speed_min=(1.1, 4.0, 6.0, 5.0),
+                   speed_max=(1.7, 5.5, 10.0, 8.0), ped_p_run=0.0, range_noise=0.0,
+                   drop_vehicle=0.0, drop_other=0.0, p_mixed=0.0)
 
 
 @struct.dataclass
@@ -192,6 +233,8 @@ class Route:
     radius: jax.Array  # (N,) float32 turn radius (0: a sharp corner)
     entry: jax.Array  # (N,) float32 distance from the centre of the first point
     v_des: jax.Array  # (N,) float32 desired speed
+    length: jax.Array  # (N,) float32 body length (pedestrians: diameter)
+    width: jax.Array  # (N,) float32 body width (pedestrians: = length)
 
 
 @struct.dataclass
@@ -253,7 +296,8 @@ def sensor_pose(params: IntersectionParams):
 def _entry(cfg, params):
     """Distance from the centre at which each slot's agent enters and leaves, `(N,)`."""
     reach = jnp.linalg.norm(sensor_pose(params)[:2]) + cfg.grid_size * cfg.cell_size / np.sqrt(2)
-    return reach + _table(cfg, params.length) / 2 + params.entry_margin
+    longest = _table(cfg, params.length) + _table(cfg, params.length_spread)
+    return reach + longest / 2 + params.entry_margin
 
 
 def _sample_routes(key, cfg: IntersectionConfig, params: IntersectionParams) -> Route:
@@ -271,6 +315,15 @@ def _sample_routes(key, cfg: IntersectionConfig, params: IntersectionParams) -> 
     turn_at = jnp.where(ped, offset, jnp.where(sigma < 0, h + params.left_setback, h))
     speed = jax.random.uniform(k_speed, (n,))
     lo, hi = _table(cfg, params.speed_min), _table(cfg, params.speed_max)
+    # Draws added after the first five use their own keys, so those five streams are unchanged.
+    k_len, k_wid, k_run = jax.random.split(jax.random.fold_in(key, 5), 3)
+    length = _table(cfg, params.length) + _table(cfg, params.length_spread) * jax.random.uniform(
+        k_len, (n,), minval=-1.0, maxval=1.0)
+    width = _table(cfg, params.width) + _table(cfg, params.width_spread) * jax.random.uniform(
+        k_wid, (n,), minval=-1.0, maxval=1.0)
+    run = ped & jax.random.bernoulli(k_run, params.ped_p_run, (n,))
+    v_des = jnp.where(run, params.run_min + (params.run_max - params.run_min) * speed,
+                      lo + (hi - lo) * speed)
     return Route(
         q=jax.random.randint(k_q, (n,), 0, 4),
         sigma=sigma,
@@ -279,7 +332,9 @@ def _sample_routes(key, cfg: IntersectionConfig, params: IntersectionParams) -> 
         turn_at=turn_at,
         radius=jnp.where(ped, 0.0, turn_at + sigma * offset),
         entry=_entry(cfg, params),
-        v_des=lo + (hi - lo) * speed,
+        v_des=v_des,
+        length=length,
+        width=jnp.where(ped, length, width),
     )
 
 
@@ -330,7 +385,7 @@ def _obstacle_speeds(cfg, params, xy, heading, v, active, route, ghost):
     kinds = cfg.kinds
     n = len(kinds)
     ped = kinds == PED
-    length, width = _table(cfg, params.length), _table(cfg, params.width)
+    length, width = route.length, route.width
     d = xy[None, :, :] - xy[:, None, :]  # (N, N, 2), j relative to i
     c, s = jnp.cos(heading)[:, None], jnp.sin(heading)[:, None]
     dx, dy = d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c
@@ -362,14 +417,14 @@ def _target_speed(cfg, params, state, route, xy, heading, v, ghost):
     b = _table(cfg, params.decel)
     agents, _ = _obstacle_speeds(cfg, params, xy, heading, v, state.active, route, ghost)
     line = route.entry - (params.road_half + params.pavement + params.stop_gap)
-    to_line = line - state.s - _table(cfg, params.length) / 2
+    to_line = line - state.s - route.length / 2
     # Committed once past the line or too close to stop even at `max_decel` (the amber dilemma);
     # the 0.5 m slack keeps an agent braking for the line from committing in the last step.
     can_stop = (to_line > -0.01) & (v**2 / (2 * params.max_decel) < to_line + 0.5)
     # Keep the junction clear: wait at the line while a vehicle of the crossing axis, or a stopped
     # one, is between its own line and the point where its rear leaves the box.
     approach, arc, _ = route_lengths(route)
-    half = _table(cfg, params.length) / 2
+    half = route.length / 2
     cleared = jnp.where(route.sigma == 0, route.entry + params.road_half, approach + arc) + half
     inside = state.active & ~ped & (to_line <= -0.01) & (state.s < cleared)
     axis = route.q % 2
@@ -412,7 +467,7 @@ def _advance(key, state: State, cfg: IntersectionConfig, params: IntersectionPar
     _, clear = _obstacle_speeds(cfg, params, xy, heading, v, state.active, route, ghost)
     room = _table(cfg, params.standstill) + route.v_des**2 / (2 * _table(cfg, params.decel))
     ready = ~state.active & (state.spawn_wait <= 0) & (clear > room)
-    length = _table(cfg, params.length)
+    length = route.length
     near = jnp.linalg.norm(xy[:, None] - xy[None], axis=-1) < (length[:, None] + length) / 2 + room
     earlier = jnp.asarray(np.tril(np.ones((n, n), bool), -1))  # j < i
     enter = ready & ~jnp.any(near & ready[None, :] & earlier, -1)
@@ -490,13 +545,15 @@ def _labels(cover, shape_class, shape_moving):
     return (classes > 0).astype(jnp.float32), classes.astype(jnp.int32), dynamic
 
 
-def observe(state: State, cfg: IntersectionConfig, params: IntersectionParams) -> Frame:
-    """Ray-traces and labels the junction at `state`."""
+def observe(state: State, cfg: IntersectionConfig, params: IntersectionParams,
+            key: jax.Array | None = None) -> Frame:
+    """Ray-traces and labels the junction at `state`; `key` draws the laser's artefacts
+    (`params.range_noise`, `drop_*`, `p_mixed`), None gives the ideal scan."""
     kinds = cfg.kinds
     ped, rect = kinds == PED, kinds != PED
     pose = sensor_pose(params)
     xy, heading = route_pose(state.route, state.s)
-    length, width = _table(cfg, params.length), _table(cfg, params.width)
+    length, width = state.route.length, state.route.width
     blocks, poles = _static_layout(params)
     # Rectangles: the vehicle-like agents, then the building blocks.
     r_xy = jnp.concatenate([xy[rect], blocks[:, :2]])
@@ -511,7 +568,15 @@ def observe(state: State, cfg: IntersectionConfig, params: IntersectionParams) -
     c_valid = jnp.concatenate([state.active[ped], jnp.ones((len(poles),), bool)])
     scene = Scene(geometry.to_local(pose, c_xy), c_rad, c_valid,
                   geometry.to_local(pose, segments), jnp.repeat(r_valid, 4))
-    ranges = scan(cfg.lidar, scene, params.max_range)
+    ranges, hit = scan_with_hits(cfg.lidar, scene, params.max_range)
+    if key is not None:
+        # Circles (pedestrians, poles) come first in the scene, then 4 segments per rectangle.
+        vehicle = np.isin(kinds[rect], (CAR, BUS))
+        on_vehicle = np.concatenate([np.zeros(len(c_rad), bool),
+                                     np.repeat(np.concatenate([vehicle, np.zeros(4, bool)]), 4)])
+        drop = jnp.where(jnp.asarray(on_vehicle)[hit], params.drop_vehicle, params.drop_other)
+        ranges = imperfect(key, ranges, drop, params.max_range, params.range_noise,
+                           params.p_mixed, params.edge_gap)
     visible, occupied = rasterise(cfg.lidar, cfg.grid, ranges, params.max_range)
     # Ground truth in the junction frame, one cover per shape.
     cells = geometry.to_parent(pose, jnp.asarray(geometry.cell_centres(cfg.grid)))
@@ -536,7 +601,7 @@ def step(key, state: State, cfg: IntersectionConfig,
          params: IntersectionParams) -> tuple[State, Frame]:
     """Advances the traffic by `params.dt`; returns the new state and its `Frame`."""
     new = _advance(key, state, cfg, params)
-    return new, observe(new, cfg, params)
+    return new, observe(new, cfg, params, jax.random.fold_in(key, 1))
 
 
 def rollout(key, cfg: IntersectionConfig, params: IntersectionParams) -> Sequence:

@@ -143,16 +143,60 @@ def ray_segment_distances(directions, segments, valid):
 
 def scan(cfg: LidarConfig, scene: Scene, max_range):
     """Ranges of every beam, `(n_beams,)` float32, clipped to `max_range` (a miss reads max)."""
+    hits = _hit_distances(cfg, scene)
+    return jnp.minimum(jnp.min(hits, axis=1, initial=jnp.inf), max_range).astype(jnp.float32)
+
+
+def scan_with_hits(cfg: LidarConfig, scene: Scene, max_range):
+    """`scan`, plus the primitive each beam hit `(n_beams,)` int32: circle `i` is `i`, segment
+    `j` is `n_circles + j` (meaningless where the beam reads `max_range`)."""
+    hits = _hit_distances(cfg, scene)
+    ranges = jnp.minimum(jnp.min(hits, axis=1, initial=jnp.inf), max_range).astype(jnp.float32)
+    if hits.shape[1] == 0:
+        return ranges, jnp.zeros(hits.shape[0], jnp.int32)
+    return ranges, jnp.argmin(hits, axis=1).astype(jnp.int32)
+
+
+def _hit_distances(cfg: LidarConfig, scene: Scene):
+    """`(n_beams, n_circles + n_segments)` distances along every beam to every primitive."""
     angles = cfg.angles
     directions = jnp.asarray(np.stack([np.cos(angles), np.sin(angles)], -1))
-    hits = jnp.concatenate(
+    return jnp.concatenate(
         [
             ray_circle_distances(directions, scene.centres, scene.radii, scene.circle_valid),
             ray_segment_distances(directions, scene.segments, scene.segment_valid),
         ],
         axis=1,
     )
-    return jnp.minimum(jnp.min(hits, axis=1, initial=jnp.inf), max_range).astype(jnp.float32)
+
+
+def imperfect(key, ranges, drop_prob, max_range, range_noise=0.0, p_mixed=0.0, edge_gap=0.5):
+    """A real scanner's artefacts applied to ideal `ranges (n_beams,)`:
+
+    - range noise: Gaussian, std `range_noise` metres, on every return;
+    - mixed pixels: a beam whose neighbour (either side) reads more than `edge_gap` further, on
+      something (not max range), straddles a depth edge; with probability `p_mixed` it returns
+      a range uniformly between its own and that neighbour's, a point in the air behind the
+      object's silhouette (the veiling effect of single-echo scanners such as the UTM-30LX);
+    - dropouts: with probability `drop_prob (n_beams,)` (the hit surface's) a beam returns
+      nothing and reads `max_range`, i.e. free space through the object (dark or specular
+      paint and glass).
+
+    All probabilities zero and `range_noise` 0 return `ranges` unchanged."""
+    k_noise, k_mix, k_frac, k_drop = jax.random.split(key, 4)
+    n = ranges.shape[0]
+    hit = ranges < max_range
+    left = jnp.concatenate([ranges[:1], ranges[:-1]])
+    right = jnp.concatenate([ranges[1:], ranges[-1:]])
+    behind = jnp.maximum(jnp.where(left < max_range, left, 0.0),
+                         jnp.where(right < max_range, right, 0.0))
+    edge = hit & (behind > ranges + edge_gap)
+    mixed = edge & jax.random.bernoulli(k_mix, p_mixed, (n,))
+    out = jnp.where(mixed, ranges + jax.random.uniform(k_frac, (n,)) * (behind - ranges), ranges)
+    out = out + range_noise * jax.random.normal(k_noise, (n,)) * hit
+    dropped = hit & jax.random.bernoulli(k_drop, drop_prob, (n,))
+    out = jnp.where(dropped | ~hit, max_range, jnp.clip(out, 0.0, max_range))
+    return out.astype(jnp.float32)
 
 
 def _cell_beams(cfg: LidarConfig, grid: GridConfig):

@@ -181,3 +181,58 @@ def test_shapes_dtypes_and_jit():
     assert vis.shape == occ.shape == (45, 45)
     assert vis.dtype == occ.dtype == jnp.float32
     np.testing.assert_array_equal(np.asarray(vis), _raster(scene)[1])
+
+
+# ----------------------------------------------------------------------------- artefacts
+imperfect = jax.jit(lidar.imperfect, static_argnames=())
+
+
+def test_imperfect_with_zero_artefacts_is_the_identity():
+    ranges = jnp.asarray(np.random.default_rng(0).uniform(1.0, MAX_RANGE, 500), jnp.float32)
+    ranges = ranges.at[::7].set(MAX_RANGE)
+    out = imperfect(jax.random.PRNGKey(0), ranges, jnp.zeros(500), MAX_RANGE)
+    np.testing.assert_array_equal(np.asarray(out), np.asarray(ranges))
+
+
+def test_scan_with_hits_names_the_primitive_hit():
+    scene = Scene.from_circles([[5.0, 0.0]], [1.0])
+    scene = Scene(scene.centres, scene.radii, scene.circle_valid,
+                  jnp.asarray([[[10.0, -50.0], [10.0, 50.0]]]), jnp.ones((1,), bool))
+    ranges, hit = jax.jit(lidar.scan_with_hits, static_argnums=0)(LIDAR, scene, MAX_RANGE)
+    ahead = int(np.argmin(np.abs(LIDAR.angles)))
+    side = int(np.argmin(np.abs(LIDAR.angles - np.deg2rad(30.0))))
+    assert int(hit[ahead]) == 0 and np.isclose(float(ranges[ahead]), 4.0, atol=1e-4)
+    assert int(hit[side]) == 1  # the wall (segment 0 = primitive n_circles + 0)
+    np.testing.assert_allclose(float(ranges[side]), 10.0 / np.cos(np.deg2rad(30.0)), atol=1e-3)
+
+
+def test_dropouts_read_max_range_at_their_rate():
+    n = 20000
+    ranges = jnp.full((n,), 8.0)
+    drop = jnp.where(jnp.arange(n) < n // 2, 0.3, 0.0)
+    out = np.asarray(imperfect(jax.random.PRNGKey(1), ranges, drop, MAX_RANGE))
+    assert set(np.unique(out)) == {8.0, MAX_RANGE}
+    assert abs(np.mean(out[: n // 2] == MAX_RANGE) - 0.3) < 0.02
+    assert np.all(out[n // 2:] == 8.0)
+
+
+def test_range_noise_has_its_std_and_spares_no_returns():
+    n = 20000
+    ranges = jnp.full((n,), 8.0).at[::2].set(MAX_RANGE)
+    out = np.asarray(imperfect(jax.random.PRNGKey(2), ranges, jnp.zeros(n), MAX_RANGE,
+                               range_noise=0.03))
+    assert np.all(out[::2] == MAX_RANGE)  # a miss stays a miss
+    assert abs(np.std(out[1::2]) - 0.03) < 0.002 and abs(np.mean(out[1::2]) - 8.0) < 0.002
+
+
+def test_mixed_pixels_fall_between_an_edge_and_what_lies_behind():
+    # Beams 0-2 on an object at 5 m, 3-5 on a wall at 9 m, 6-7 on nothing, 8-9 at 9.2 m.
+    base = np.array([5, 5, 5, 9, 9, 9, MAX_RANGE, MAX_RANGE, 9.2, 9.2], np.float32)
+    outs = np.stack([np.asarray(imperfect(jax.random.PRNGKey(s), jnp.asarray(base),
+                                          jnp.zeros(10), MAX_RANGE, p_mixed=1.0))
+                     for s in range(50)])
+    edge = outs[:, 2]
+    assert np.all((edge >= 5.0) & (edge <= 9.0)) and np.std(edge) > 0.5
+    # Not at an edge (behind-neighbour nearer than edge_gap, or beyond is max range): unchanged.
+    np.testing.assert_array_equal(outs[:, [0, 1, 3, 4, 5, 6, 7, 8, 9]],
+                                  np.broadcast_to(base[[0, 1, 3, 4, 5, 6, 7, 8, 9]], (50, 9)))
