@@ -17,6 +17,14 @@ they are missing. `quick` therefore works on the quick junction grid (50 x 50 ce
 the thesis's 100 x 100 of 0.2 m) with the thesis's label budget: 1000 labelled training scans
 (50 sequences x 20 frames) and 400 test scans (20 x 20).
 
+The labelled training and validation scans are each one continuous recording (consecutive
+sequences of one scene, `static_intersection.recording`), because the thesis hand-labelled a
+stretch of its log: "the 3 minute long labelled dataset" (4.3.4; 1000 scans are 2 min at 8 Hz).
+Such a stretch holds far fewer distinct agents than 1000 scans drawn from independent scenes,
+which is the regime where a representation learned from the whole unlabelled log should help
+most. The test scans stay independent test sequences, the more varied measure.
+`--no-label-recording` draws the labelled scans from independent sequences instead.
+
 Labels: the junction's per-cell classes on the observed occupied cells (static obstacle = the
 thesis's "background", pedestrian, cyclist, vehicle); a return whose cell holds no labelled object
 (a boundary cell, see sims.intersection) is left out. Binary: moving agents are DYNAMIC, everything
@@ -63,6 +71,11 @@ class Config(tracking.OptimiserFields):
     """Labelled training sequences, from the tracker's training split (scans = x seq_len)."""
     n_label_val: int = 16
     """Labelled validation sequences (early stopping), from the tracker's validation split."""
+    label_recording: bool = True
+    """Labelled training and validation scans are one continuous recording each (consecutive
+    sequences of one scene, as a hand-labelled stretch of a real log: thesis 4.3.4, "the 3 minute
+    long labelled dataset"); --no-label-recording takes the first independent sequences of the
+    tracker's splits instead. Test scans are always independent test sequences."""
     n_label_test: int = 20
     """Labelled test sequences, from the tracker's test split."""
     steps: int = 400
@@ -206,12 +219,21 @@ def pretrained_tracker(si_cfg: si_exp.Config, name: str) -> tuple[dt.TrackerConf
     return tcfg, params
 
 
+@functools.lru_cache(maxsize=4)
+def labelled_recording(si_cfg: si_exp.Config, split: str, n: int) -> dict[str, np.ndarray]:
+    """`si_exp.recording`, once per run (Table 4.1 and the binary heads share it)."""
+    return si_exp.recording(si_cfg, split, n)
+
+
 def junction_splits(cfg: Config, binary: bool) -> dict[str, dict]:
     data = si_exp.make_datasets(cfg.si)
     sizes = {"train": cfg.n_label_train, "val": cfg.n_label_val, "test": cfg.n_label_test}
     splits = {}
     for split, n in sizes.items():
-        d = subset(data[split], n)
+        if cfg.label_recording and split != "test":
+            d = labelled_recording(cfg.si, split, n)
+        else:
+            d = subset(data[split], n)
         labels, labelled = class_labels(d)
         if binary:
             labels = d["dynamic"].astype(np.int32)

@@ -26,8 +26,10 @@ GRU3DilConv_48 0.74, GRU3DilConvBias_48 0.84; hence 200 steps each (the whole qu
 model: trained on (`long`) until the validation loss stopped improving, GRU3DilConvBias_48 went
 from blanked F1 0.653 to 0.717 (best step 1050), RNN48 from 0.520 to 0.657 (1050) and
 RNN16_encoder from 0.101 to 0.604 (1300). `long` is `quick` with up to 1500 steps, so that a
-model stops on its validation loss (patience 3 x 50 steps) instead of the budget; data and
-trajectory are quick's, so it can start from quick's step-200 checkpoints copied into
+model stops on its validation loss (patience 3 x 50 steps) instead of the budget, on the ideal
+junction (`--ideal-junction`: one size per class, no runners or slow cyclists, an ideal laser)
+that its committed results were trained on before the junction gained those; it can start from
+the step-200 checkpoints of `quick --ideal-junction` copied into
 `checkpoints/static_intersection/long/`.
 
 Writes results/static_intersection/<preset>/metrics.json (SPEC section 7; curves
@@ -101,6 +103,10 @@ class Config(tracking.TrainingFields):
     """Training sequences the model-free tracker's parameters are tuned on."""
     static_map_steps: int = 20
     """Fig 4.9: filter steps run on all-blanked input before showing the output."""
+    ideal_junction: bool = False
+    """Simulate `sims.intersection.IntersectionParams.ideal()`: one size and speed range per
+    class and an ideal laser (the junction before per-agent sizes, runners, slow cyclists and
+    laser artefacts; `long` keeps it, the setting its results were trained on)."""
 
     def __post_init__(self):
         super().__post_init__()
@@ -148,6 +154,10 @@ class Config(tracking.TrainingFields):
         return si.IntersectionConfig(grid_size=self.grid_size, cell_size=self.cell_size,
                                      seq_len=self.seq_len)
 
+    @property
+    def sim_params(self) -> si.IntersectionParams:
+        return si.IntersectionParams.ideal() if self.ideal_junction else si.IntersectionParams()
+
 
 _QUICK = Config(preset="quick", grid_size=50, cell_size=0.4, n_train=300, n_val=16, n_test=100,
                 seq_len=20, steps=200, batch_size=2, optimizer="adam", learning_rate=3e-3,
@@ -161,9 +171,12 @@ PRESETS = {
                      static_map_steps=3, progress=False)),
     "quick": ("Default, ~25-45 min on 2 CPU cores: 50 x 50 cells of 0.4 m (the thesis area at "
               "half resolution), one 10/10 period, 300 training sequences, Adam.", _QUICK),
-    "long": ("The quick study trained on to early stopping (at most 1500 steps; 5-45 min per "
-             "model on 2 CPU cores, hours for all twelve: choose --models).",
-             dataclasses.replace(_QUICK, preset="long", steps=1500)),
+    "converged": ("The quick study trained on to early stopping (at most 1500 steps; 5-45 min "
+                  "per model on 2 CPU cores, hours for all twelve: choose --models).",
+                  dataclasses.replace(_QUICK, preset="converged", steps=1500)),
+    "long": ("The quick study on the ideal junction trained on to early stopping (at most 1500 "
+             "steps; 5-45 min per model on 2 CPU cores, hours for all twelve: choose --models).",
+             dataclasses.replace(_QUICK, preset="long", steps=1500, ideal_junction=True)),
     "paper": ("Thesis scale: 100 x 100 at 0.2 m, 40 frames (10/10 twice), 65 min train / 10 min "
               "test at 8 Hz, Adagrad 0.01, batch 1, early stopping.",
               Config(preset="paper")),
@@ -174,7 +187,7 @@ PRESETS = {
 def _sample(cfg: Config, keys: jax.Array) -> types.SimpleNamespace:
     """The junction's sequences under the `experiments.tracking` field names (`visibility`,
     `occupancy`, `unoccluded`) plus the labels `dynamic` and `classes` (sims.intersection codes)."""
-    seq = si.sample_batch(keys, cfg.sim, si.IntersectionParams())
+    seq = si.sample_batch(keys, cfg.sim, cfg.sim_params)
     return types.SimpleNamespace(visibility=seq.visible, occupancy=seq.occupied,
                                  unoccluded=seq.target, dynamic=seq.dynamic, classes=seq.classes)
 
@@ -192,6 +205,25 @@ def make_datasets(cfg: Config) -> dict[str, dict]:
     chunk = min(32, max(cfg.n_train, cfg.n_val, cfg.n_test))
     return {split: _materialise(cfg, si.dataset_keys(cfg.data_seed, split, n), chunk)
             for split, n in (("train", cfg.n_train), ("val", cfg.n_val), ("test", cfg.n_test))}
+
+
+def recording(cfg: Config, split: str, n_sequences: int) -> dict[str, np.ndarray]:
+    """One continuous recording of `split`, `n_sequences * cfg.seq_len` frames of the same traffic
+    (one burn-in, then no reset), cut into `n_sequences` consecutive sequences of `cfg.seq_len`
+    frames: arrays `(n_sequences, seq_len, ...)` like `make_datasets`'.
+
+    This is what a hand-labelled subset of a real log is (thesis 4.3.4: "the 3 minute long
+    labelled dataset"): a few minutes of one scene, whose agents reappear across its sequences,
+    not `n_sequences` independent scenes. Its simulator key is the first of `split` that
+    `make_datasets` does not use (index `n_<split>`), so the recording is none of the tracker's
+    sequences but follows the same distribution."""
+    n_split = {"train": cfg.n_train, "val": cfg.n_val, "test": cfg.n_test}[split]
+    if n_sequences < 1:
+        raise ValueError(f"n_sequences must be >= 1, got {n_sequences}")
+    key = si.dataset_keys(cfg.data_seed, split, n_split + 1)[n_split:]
+    long = dataclasses.replace(cfg, seq_len=n_sequences * cfg.seq_len)
+    data = _materialise(long, key, chunk=1)
+    return {k: v.reshape(n_sequences, cfg.seq_len, *v.shape[2:]) for k, v in data.items()}
 
 
 def base_rate(data: dict) -> float:

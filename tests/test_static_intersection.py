@@ -89,14 +89,44 @@ def test_cli_default_preset_is_quick():
 
 
 def test_long_preset_continues_quick_trajectory():
-    """`long` may resume quick's checkpoints: it must differ from quick only in name and steps,
-    and the training config it builds must agree on every field a checkpoint is keyed by."""
+    """`long` may resume the checkpoints of `quick --ideal-junction` (it is that run trained on):
+    it must differ from quick only in name, steps and junction, and the training config it builds
+    must agree on every field a checkpoint is keyed by."""
     import dataclasses
 
     from dtrack import train
     quick, long = si_exp.PRESETS["quick"][1], si_exp.PRESETS["long"][1]
     diff = {f.name for f in dataclasses.fields(quick)
             if getattr(quick, f.name) != getattr(long, f.name)}
-    assert diff == {"preset", "steps"} and long.steps > quick.steps
+    assert diff == {"preset", "steps", "ideal_junction"} and long.steps > quick.steps
+    assert long.ideal_junction and not quick.ideal_junction
     tq, tl = quick.train_config(0), long.train_config(0)
     assert all(getattr(tq, f) == getattr(tl, f) for f in train._TRAJECTORY_FIELDS)
+    # `converged` resumes quick's own checkpoints: the same junction, more steps.
+    conv = si_exp.PRESETS["converged"][1]
+    diff = {f.name for f in dataclasses.fields(quick)
+            if getattr(quick, f.name) != getattr(conv, f.name)}
+    assert diff == {"preset", "steps"} and conv.steps > quick.steps
+    tc = conv.train_config(0)
+    assert all(getattr(tq, f) == getattr(tc, f) for f in train._TRAJECTORY_FIELDS)
+
+
+def test_recording_is_one_continuous_scene_cut_into_sequences():
+    """Consecutive sequences of a recording join like consecutive frames (the same agents one
+    step on), unlike independent sequences; the recording is none of the tracker's sequences."""
+    _, cfg = si_exp.PRESETS["smoke"]
+    rec = si_exp.recording(cfg, "train", 3)
+    assert rec["occupancy"].shape == (3, cfg.seq_len, cfg.grid_size, cfg.grid_size)
+    assert rec["ego"].shape == (3, cfg.seq_len, 3)
+    truth = rec["unoccluded"].astype(bool)
+
+    def change(a, b):  # cells whose unoccluded occupancy differs between two frames
+        return int(np.sum(a != b))
+
+    within = [change(s[t], s[t + 1]) for s in truth for t in range(cfg.seq_len - 1)]
+    joins = [change(truth[i, -1], truth[i + 1, 0]) for i in range(2)]
+    assert max(joins) <= max(within)
+    data = si_exp.make_datasets(cfg)["train"]["unoccluded"].astype(bool)
+    apart = [change(data[i, -1], data[i + 1, 0]) for i in range(len(data) - 1)]
+    assert min(apart) > max(joins)
+    assert not any(np.array_equal(truth[0], d) for d in data)
