@@ -4,10 +4,10 @@ tracking pipeline, tuned on training sequences only, and the last observed state
 Fig 4.8 (a, b, c: F1 mean +-1 std over the 10 blanked steps = 1.25 s, parameter counts in the
 legends), Fig 4.9 (the output with no input at all: the learned static map) and a TP/FP/FN sequence.
 
-    python -m experiments.static_intersection            # 'quick' (43 min on 2 shared CPU cores)
+    python -m experiments.static_intersection            # 'quick' (about 35 min on 2 CPU cores)
     python -m experiments.static_intersection smoke      # seconds; used by the tests
     python -m experiments.static_intersection paper      # thesis scale (GPU advised)
-    python -m experiments.static_intersection long --models RNN16_encoder RNN48 GRU3DilConvBias_48
+    python -m experiments.static_intersection converged --models RNN16_encoder GRU3DilConvBias_48
     python -m experiments.static_intersection quick --models RNN16_encoder GRU3DilConv_16
 
 `quick` is NOT the thesis grid: 50 x 50 cells of 0.4 m (the same 20 x 20 m area at half the
@@ -21,16 +21,15 @@ Cost of one quick training step (batch 2, 50 x 50, 20 frames, forward + backward
 the 2 CPU cores while one or two other training jobs shared them, in seconds: RNN16_encoder 0.20,
 RNN48_encoder 1.71, RNN48 1.49, RNN48_split 0.68, GRU3_16_ker3 0.66, GRU3_16_ker5 1.09,
 GRU3_16_ker7 1.83, GRU3DilConv_16 0.65, GRU3DilConv_16_A 0.99, GRU3DilConvBias_16 0.79,
-GRU3DilConv_48 0.74, GRU3DilConvBias_48 0.84; hence 200 steps each (the whole quick run took
-43 min so shared; roughly half of that alone, judging by timing runs). 200 steps converge no
-model: trained on (`long`) until the validation loss stopped improving, GRU3DilConvBias_48 went
-from blanked F1 0.653 to 0.717 (best step 1050), RNN48 from 0.520 to 0.657 (1050) and
-RNN16_encoder from 0.101 to 0.604 (1300). `long` is `quick` with up to 1500 steps, so that a
-model stops on its validation loss (patience 3 x 50 steps) instead of the budget, on the ideal
-junction (`--ideal-junction`: one size per class, no runners or slow cyclists, an ideal laser)
-that its committed results were trained on before the junction gained those; it can start from
-the step-200 checkpoints of `quick --ideal-junction` copied into
-`checkpoints/static_intersection/long/`.
+GRU3DilConv_48 0.74, GRU3DilConvBias_48 0.84; hence 200 steps each (the committed quick run
+trained 9 models in 27 min on one core while the other 3 took 8 min on the other). 200 steps
+converge no model. `converged` is `quick` trained on, up to 1500 steps, until the validation loss
+has not improved for 6 evaluations (300 steps); it shares quick's data and trajectory, so it can
+start from quick's step-200 checkpoints copied into `checkpoints/static_intersection/converged/`.
+`long` is the same on the ideal junction (`--ideal-junction`: one size per class, no runners or
+slow cyclists, an ideal laser) with quick's patience of 3, the setting its committed results were
+trained on before the junction gained those; it can start from the step-200 checkpoints of
+`quick --ideal-junction` copied into `checkpoints/static_intersection/long/`.
 
 Writes results/static_intersection/<preset>/metrics.json (SPEC section 7; curves
 `intersection/<model>`, `intersection/model_free_tracker`, `intersection/last_observed`) and the
@@ -171,9 +170,10 @@ PRESETS = {
                      static_map_steps=3, progress=False)),
     "quick": ("Default, ~25-45 min on 2 CPU cores: 50 x 50 cells of 0.4 m (the thesis area at "
               "half resolution), one 10/10 period, 300 training sequences, Adam.", _QUICK),
-    "converged": ("The quick study trained on to early stopping (at most 1500 steps; 5-45 min "
-                  "per model on 2 CPU cores, hours for all twelve: choose --models).",
-                  dataclasses.replace(_QUICK, preset="converged", steps=1500)),
+    "converged": ("The quick study trained on until the validation loss has not improved for "
+                  "300 steps (at most 1500 steps; 5-60 min per model on 2 CPU cores, hours for "
+                  "all twelve: choose --models).",
+                  dataclasses.replace(_QUICK, preset="converged", steps=1500, patience=6)),
     "long": ("The quick study on the ideal junction trained on to early stopping (at most 1500 "
              "steps; 5-45 min per model on 2 CPU cores, hours for all twelve: choose --models).",
              dataclasses.replace(_QUICK, preset="long", steps=1500, ideal_junction=True)),

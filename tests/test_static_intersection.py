@@ -102,11 +102,12 @@ def test_long_preset_continues_quick_trajectory():
     assert long.ideal_junction and not quick.ideal_junction
     tq, tl = quick.train_config(0), long.train_config(0)
     assert all(getattr(tq, f) == getattr(tl, f) for f in train._TRAJECTORY_FIELDS)
-    # `converged` resumes quick's own checkpoints: the same junction, more steps.
+    # `converged` resumes quick's own checkpoints: the same junction, more steps and patience.
     conv = si_exp.PRESETS["converged"][1]
     diff = {f.name for f in dataclasses.fields(quick)
             if getattr(quick, f.name) != getattr(conv, f.name)}
-    assert diff == {"preset", "steps"} and conv.steps > quick.steps
+    assert diff == {"preset", "steps", "patience"} and conv.steps > quick.steps
+    assert conv.patience > quick.patience
     tc = conv.train_config(0)
     assert all(getattr(tq, f) == getattr(tc, f) for f in train._TRAJECTORY_FIELDS)
 
