@@ -90,8 +90,10 @@ at the junction centre, X north, Y east, heading clockwise from north, docs/conv
   `IntersectionParams.ideal()` switches them off, with the one-size agents, and reproduces the
   first version of this junction bit for bit.
 
-Speed (measured on 2 shared CPU cores, jax 0.10): `sample_batch` of 8 sequences x 40 frames at
-100 x 100 (240 burn-in steps each) takes 2.4-2.6 s after a compile of about 11 s.
+Speed (jax 0.10.2, the 2 CPU cores otherwise idle): `sample_batch` of 8 sequences x 40 frames at
+100 x 100 (240 burn-in steps each), laser artefacts included, takes 1.96-2.33 s after a compile
+of about 10 s; with `IntersectionParams.ideal()` (the same compiled code, the artefact draws
+still made) 1.86-2.14 s (two runs of three batches each).
 """
 
 from __future__ import annotations

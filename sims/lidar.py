@@ -142,32 +142,27 @@ def ray_segment_distances(directions, segments, valid):
 
 
 def scan(cfg: LidarConfig, scene: Scene, max_range):
-    """Ranges of every beam, `(n_beams,)` float32, clipped to `max_range` (a miss reads max)."""
-    hits = _hit_distances(cfg, scene)
-    return jnp.minimum(jnp.min(hits, axis=1, initial=jnp.inf), max_range).astype(jnp.float32)
+    """Ranges of every beam, `(n_beams,)` float32, clipped to `max_range` (a miss reads max).
+    (Under jit the unused hit indices of `scan_with_hits` are dead code and cost nothing.)"""
+    return scan_with_hits(cfg, scene, max_range)[0]
 
 
 def scan_with_hits(cfg: LidarConfig, scene: Scene, max_range):
     """`scan`, plus the primitive each beam hit `(n_beams,)` int32: circle `i` is `i`, segment
     `j` is `n_circles + j` (meaningless where the beam reads `max_range`)."""
-    hits = _hit_distances(cfg, scene)
-    ranges = jnp.minimum(jnp.min(hits, axis=1, initial=jnp.inf), max_range).astype(jnp.float32)
-    if hits.shape[1] == 0:
-        return ranges, jnp.zeros(hits.shape[0], jnp.int32)
-    return ranges, jnp.argmin(hits, axis=1).astype(jnp.int32)
-
-
-def _hit_distances(cfg: LidarConfig, scene: Scene):
-    """`(n_beams, n_circles + n_segments)` distances along every beam to every primitive."""
     angles = cfg.angles
     directions = jnp.asarray(np.stack([np.cos(angles), np.sin(angles)], -1))
-    return jnp.concatenate(
+    hits = jnp.concatenate(
         [
             ray_circle_distances(directions, scene.centres, scene.radii, scene.circle_valid),
             ray_segment_distances(directions, scene.segments, scene.segment_valid),
         ],
         axis=1,
-    )
+    )  # (n_beams, n_circles + n_segments)
+    ranges = jnp.minimum(jnp.min(hits, axis=1, initial=jnp.inf), max_range).astype(jnp.float32)
+    if hits.shape[1] == 0:
+        return ranges, jnp.zeros(hits.shape[0], jnp.int32)
+    return ranges, jnp.argmin(hits, axis=1).astype(jnp.int32)
 
 
 def imperfect(key, ranges, drop_prob, max_range, range_noise=0.0, p_mixed=0.0, edge_gap=0.5):
