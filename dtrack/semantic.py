@@ -15,12 +15,15 @@ Conventions (the thesis's, with the reasons):
     'predicted' (5.5, Fig 5.26b) = visible cells the tracker predicts occupied (p > 0.5), where
     every non-DYNAMIC label, free space included, is a negative. Optional `label_mask` in the batch
     replaces the default labelled cells (e.g. zeros for unlabelled frames).
-  * "No pre-training" (Table 4.1d): the thesis trains the same network from a random
-    initialisation on the labels only. Its static biases "positively contribute to classifying the
-    static background" and its background IoU is the best of all rows, which a frozen random
-    tracker (whose biases carry no place information) could not give; so that row is
-    `train_head(..., freeze_tracker=False)` on `dtrack.filter.init_params`, errors reaching every
-    tracker weight through time. `freeze_tracker=True` on random params is also available.
+  * "No pre-training" (Table 4.1d) is the same head on the tracker left at its random
+    initialisation, frozen like the others: the thesis back-propagates the classification errors
+    "*only* ... through the classifier's decoder layer" (4.3.4, its emphasis) and lists
+    back-propagating them "through the hidden state and time" as future work (4.3.5); its
+    untrained row captures "the permanent static background and buses, characterised by long
+    segments", what random recurrent features keep, and confuses the small dynamic classes. So
+    that row is `train_head(..., freeze_tracker=True)` on `dtrack.filter.init_params`.
+    `freeze_tracker=False` trains head and tracker together, errors reaching every tracker weight
+    through time (the future-work variant; experiments.semantics reports it as an extra row).
 
 Params are plain dicts: `{'head': ...}` while training a frozen tracker (the tracker travels in the
 batch under 'tracker', so its gradient is never computed) or `{'head': ..., 'tracker': ...}`.
@@ -202,7 +205,7 @@ def tracker_outputs(cfg: TrackerConfig, tracker: dict, batch: dict) -> tuple[jax
 
 
 def _forward(cfg, head, params, batch):
-    if "tracker" in params:  # trained jointly (no pre-training variant)
+    if "tracker" in params:  # trained jointly (the end-to-end variant)
         occ, hidden = tracker_outputs(cfg, params["tracker"], batch)
     elif "hidden" in batch:
         occ, hidden = batch["occupancy_logits"], batch["hidden"]
@@ -263,7 +266,8 @@ def train_head(key: jax.Array, cfg: TrackerConfig, head: HeadConfig, tracker: di
 
     Args:
       key: initialises the head (unless `head_params` is given).
-      tracker: tracker params; pre-trained, or `dt.init_params(...)` for the no-pre-training row.
+      tracker: tracker params; pre-trained, or `dt.init_params(...)` for the no-pre-training row
+        (frozen) and the end-to-end variant (`freeze_tracker=False`).
       make_batch: `(split, indices) -> batch` as in `semantic_loss` (without 'tracker').
       freeze_tracker: True: only the head is differentiated and updated (the tracker goes in the
         batch, under stop_gradient). False: tracker and head are trained together.

@@ -1,7 +1,11 @@
 """Scene semantics by inductive transfer (thesis 4.3 and 5.5): small decoders on the hidden state of
 trackers pre-trained for tracking, trained on a small labelled subset with the tracker frozen.
 Reproduces Table 4.1 (per-class and global IoU of a 7x7 softmax head on GRU3DilConvBias_48,
-GRU3DilConv_48, GRU3DilConvBias_16, and GRU3DilConvBias_48 trained from scratch on the labels),
+GRU3DilConv_48, GRU3DilConvBias_16, and on GRU3DilConvBias_48 with no pre-training: the same head
+on the untrained, randomly initialised tracker, errors reaching only the head as in thesis 4.3.4),
+one row beyond the thesis (the whole GRU3DilConvBias_48 trained end to end on the labels from the
+same initialisation, the thesis's future-work question of semantic errors back-propagated through
+the hidden state and time; `--no-end-to-end` skips it),
 the binary static/dynamic F1 of 4.3.5, Fig 4.14 (row- and column-normalised confusion matrices),
 Fig 4.12 (a coloured example sequence) and Fig 5.27 (two-layer static/dynamic decoder on the
 frozen GRU3_VO tracker of the moving-sensor Dataset 2: F1 mean +-1 std over the 20 steps).
@@ -50,7 +54,9 @@ from experiments import static_intersection as si_exp
 
 EXPERIMENT = "semantics"
 PRETRAINED = ("GRU3DilConvBias_48", "GRU3DilConv_48", "GRU3DilConvBias_16")
-SCRATCH = "GRU3DilConvBias_48"  # the no-pre-training row of Table 4.1
+SCRATCH = "GRU3DilConvBias_48"  # the no-pre-training row of Table 4.1 (and the end-to-end row)
+NO_PRETRAINING = f"{SCRATCH}_no_pretraining"  # Table 4.1d: head on the frozen random tracker
+END_TO_END = f"{SCRATCH}_end_to_end"  # beyond the thesis: the whole network trained on labels
 BINARY = ("GRU3DilConvBias_48", "GRU3DilConv_48")  # thesis 4.3.5
 CLASS_COLOURS = ["#7f7f7f", "#2ca02c", "#ff7f0e", "#1f77b4"]  # background, ped., cyc., vehicle
 
@@ -78,8 +84,12 @@ class Config(tracking.OptimiserFields):
     tracker's splits instead. Test scans are always independent test sequences."""
     n_label_test: int = 20
     """Labelled test sequences, from the tracker's test split."""
+    end_to_end: bool = True
+    """Also train the whole GRU3DilConvBias_48 from its random initialisation on the labels (the
+    semantic errors back-propagated through the hidden state and time, which the thesis leaves to
+    future work, 4.3.5); the row `GRU3DilConvBias_48_end_to_end`, not part of Table 4.1."""
     steps: int = 400
-    """Maximum optimiser steps per head (the no-pre-training network gets the same)."""
+    """Maximum optimiser steps per head (the end-to-end network gets the same)."""
     batch_size: int = 2
     """Sequences per step."""
     optimizer: str = "adam"
@@ -242,15 +252,16 @@ def junction_splits(cfg: Config, binary: bool) -> dict[str, dict]:
 
 
 def fit_head(cfg: Config, name: str, tcfg, tracker, head, splits, shown, *, weights=None,
-             pretrained: bool = True, steps: int | None = None, batch_size: int | None = None):
-    """Train one head (frozen pre-trained tracker, or the whole network from scratch)."""
+             frozen: bool = True, steps: int | None = None, batch_size: int | None = None):
+    """Train one head on the frozen `tracker` (pre-trained or random: errors reach only the
+    head), or with `frozen=False` the head and the tracker together."""
     cached = ({s: hidden_states(tcfg, tracker, splits[s], shown) for s in ("train", "val")}
-              if pretrained else None)
+              if frozen else None)
     tc = cfg.optimiser_config(steps=steps, batch_size=batch_size)
     ckpt = (pathlib.Path(cfg.ckpt_root) / EXPERIMENT / cfg.preset / name).resolve()
     params, fit = semantic.train_head(
         jax.random.key(0), tcfg, head, tracker, batches(splits, shown, cached),
-        len(splits["train"]["ego"]), len(splits["val"]["ego"]), tc, freeze_tracker=pretrained,
+        len(splits["train"]["ego"]), len(splits["val"]["ego"]), tc, freeze_tracker=frozen,
         weights=weights, ckpt_dir=ckpt, progress=cfg.progress)
     summary = {"best_step": fit.best_step, "best_val_loss": fit.best_val,
                "epochs_to_converge": fit.best_step * tc.batch_size / len(splits["train"]["ego"]),
@@ -259,19 +270,30 @@ def fit_head(cfg: Config, name: str, tcfg, tracker, head, splits, shown, *, weig
     return params, summary
 
 
+def table_rows(cfg: Config) -> list[tuple[str, str, bool, bool]]:
+    """`(row, model, pre-trained, frozen)` of Table 4.1 (plus the end-to-end row if asked).
+
+    Table 4.1d, "no pre-training on tracking", is the same 7x7 head on GRU3DilConvBias_48 left at
+    its random initialisation (key 1), trained like the others: the thesis back-propagates the
+    classification errors "*only* ... through the classifier's decoder layer" (4.3.4, its
+    emphasis) and names back-propagating them "through the hidden state and time" as future work
+    (4.3.5). The end-to-end row is that future work, from the same initialisation."""
+    rows = [(m, m, True, True) for m in PRETRAINED] + [(NO_PRETRAINING, SCRATCH, False, True)]
+    return rows + ([(END_TO_END, SCRATCH, False, False)] if cfg.end_to_end else [])
+
+
 def table_4_1(cfg: Config, shown) -> tuple[dict, dict, dict, dict]:
     """IoU rows, confusion matrices, test predictions and training summaries of Table 4.1."""
     splits = junction_splits(cfg, binary=False)
     weights = semantic.class_weights(splits["train"]["labels"], splits["train"]["label_mask"])
     head = semantic.multiclass_head()
     iou, confusion, preds, training = {}, {}, {}, {}
-    rows = [(m, m, True) for m in PRETRAINED] + [(f"{SCRATCH}_no_pretraining", SCRATCH, False)]
-    for row, model, pretrained in rows:
+    for row, model, pretrained, frozen in table_rows(cfg):
         tcfg, tracker = pretrained_tracker(cfg.si, model)
         if not pretrained:
             tracker = dt.init_params(jax.random.key(1), tcfg)
         params, training[row] = fit_head(cfg, row, tcfg, tracker, head, splits, shown,
-                                         weights=weights, pretrained=pretrained)
+                                         weights=weights, frozen=frozen)
         test = splits["test"]
         preds[row] = predict_all(tcfg, head, params, test, shown)
         conf = semantic.confusion_matrix(preds[row]["labels"], test["labels"], preds[row]["mask"])
@@ -332,13 +354,14 @@ def main(cfg: Config) -> dict:
     mean, std = metrics.f1_curve(f1)
     curves = {"dataset2/GRU3_VO_semantic": results.curve(mean, std, ~ms_shown)}
     best = max(iou[m]["global"] for m in PRETRAINED)
+    gain = {"best_pretrained_minus_no_pretraining": best - iou[NO_PRETRAINING]["global"],
+            f"{SCRATCH}_minus_no_pretraining":
+                iou[SCRATCH]["global"] - iou[NO_PRETRAINING]["global"]}
+    if END_TO_END in iou:
+        gain[f"{SCRATCH}_minus_end_to_end"] = iou[SCRATCH]["global"] - iou[END_TO_END]["global"]
     tables = {"iou": iou, "binary_dynamic_f1": binary,
               "confusion": {r: c.tolist() for r, c in confusion.items()},
-              "pretraining_gain_global_iou": {
-                  "best_pretrained_minus_no_pretraining":
-                      best - iou[f"{SCRATCH}_no_pretraining"]["global"],
-                  f"{SCRATCH}_minus_no_pretraining":
-                      iou[SCRATCH]["global"] - iou[f"{SCRATCH}_no_pretraining"]["global"]},
+              "pretraining_gain_global_iou": gain,
               "semantic_f1_5_5": {"dataset2/GRU3_VO_semantic": {
                   "mean_f1": float(np.mean(f1)), "blanked_mean_f1": float(f1[:, ~ms_shown].mean()),
                   "shown_mean_f1": float(f1[:, ms_shown].mean())}}}
@@ -376,7 +399,7 @@ def _figures(cfg, out, confusion, preds, binary_preds, curves, shown) -> None:
     gt, _ = class_labels(subset(test, 1))
     rows = {"ground truth": np.where(labelled, gt[0], -1)}
     rows.update({r: np.where(p["mask"][0], p["labels"][0], -1) for r, p in preds.items()
-                 if r in (PRETRAINED[0], f"{SCRATCH}_no_pretraining")})
+                 if r in (PRETRAINED[0], NO_PRETRAINING, END_TO_END)})
     _plot_labels(out / "classes_sequence.png", rows, CLASS_COLOURS, list(semantic.CLASS_NAMES),
                  shown, "4-class labels on the returns, test sequence 0")
     figures.plot_f1_curves(out / "fig5_27_semantic_f1.png",

@@ -113,7 +113,7 @@ def test_train_head_updates_only_the_head_unless_unfrozen(tiny):
     assert not np.allclose(frozen["head"]["out"]["w"], h0["out"]["w"])
     joint, _ = sem.train_head(_key(0), cfg, head, tracker, make, 4, 0, tc,
                               freeze_tracker=False)
-    # Unfrozen (the no-pre-training row), the same loss does reach and change the tracker.
+    # Unfrozen (the end-to-end variant), the same loss does reach and change the tracker.
     assert not np.allclose(joint["tracker"]["layers"][0]["w_gates"],
                            tracker["layers"][0]["w_gates"])
     with pytest.raises(ValueError, match="softmax"):

@@ -10,7 +10,7 @@ import pytest
 from experiments import results, semantics
 
 ROWS = ("GRU3DilConvBias_48", "GRU3DilConv_48", "GRU3DilConvBias_16",
-        "GRU3DilConvBias_48_no_pretraining")
+        "GRU3DilConvBias_48_no_pretraining", "GRU3DilConvBias_48_end_to_end")
 COLUMNS = ("background", "pedestrian", "cyclist", "vehicle", "global")
 
 
@@ -36,6 +36,13 @@ def test_smoke_writes_spec_results(smoke):
         assert iou[row]["global"] is not None and 0.0 <= iou[row]["global"] <= 1.0
     for model in semantics.BINARY:
         assert 0.0 <= record["tables"]["binary_dynamic_f1"][model]["f1_dynamic"] <= 1.0
+    gain = record["tables"]["pretraining_gain_global_iou"]
+    for other in ("no_pretraining", "end_to_end"):
+        assert gain[f"GRU3DilConvBias_48_minus_{other}"] == pytest.approx(
+            iou["GRU3DilConvBias_48"]["global"] - iou[f"GRU3DilConvBias_48_{other}"]["global"])
+    assert gain["best_pretrained_minus_no_pretraining"] == pytest.approx(
+        max(iou[m]["global"] for m in semantics.PRETRAINED)
+        - iou["GRU3DilConvBias_48_no_pretraining"]["global"])
     curve = record["curves"]["dataset2/GRU3_VO_semantic"]
     ms = cfg.ms
     assert len(curve["f1_mean"]) == len(curve["f1_std"]) == ms.seq_len
@@ -47,6 +54,19 @@ def test_smoke_writes_spec_results(smoke):
     pngs = sorted(p.name for p in out.glob("*.png"))
     assert pngs == ["classes_sequence.png", "fig4_12_static_dynamic.png",
                     "fig4_14_confusion.png", "fig5_27_semantic_f1.png"]
+
+
+def test_no_pretraining_row_is_the_frozen_random_tracker():
+    """Table 4.1d keeps the thesis's procedure (errors only reach the head, 4.3.4) on an untrained
+    tracker; only the extra end-to-end row trains the tracker, and it can be left out."""
+    _, cfg = semantics.PRESETS["quick"]
+    rows = {row: (model, pretrained, frozen)
+            for row, model, pretrained, frozen in semantics.table_rows(cfg)}
+    assert rows["GRU3DilConvBias_48_no_pretraining"] == ("GRU3DilConvBias_48", False, True)
+    assert rows["GRU3DilConvBias_48_end_to_end"] == ("GRU3DilConvBias_48", False, False)
+    assert all(rows[m] == (m, True, True) for m in semantics.PRETRAINED)
+    short = [r[0] for r in semantics.table_rows(dataclasses.replace(cfg, end_to_end=False))]
+    assert short == [*semantics.PRETRAINED, "GRU3DilConvBias_48_no_pretraining"]
 
 
 def test_class_labels_follow_semantic_convention():
