@@ -315,7 +315,6 @@ def _precompute(cfg: OsmConfig) -> OsmData:
 
 
 def _local_graphs(cfg, segs, lanes, succ, pts, length, samples, junctions, degree) -> OsmData:
-    grid = cfg.grid
     lane_xy = pts.reshape(-1, 2)
     lane_of = np.repeat(np.arange(len(lanes)), pts.shape[1])
     jxy = np.asarray(list(junctions.values())) if junctions else np.zeros((0, 2))
