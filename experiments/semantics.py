@@ -84,6 +84,12 @@ class Config(tracking.OptimiserFields):
     tracker's splits instead. Test scans are always independent test sequences."""
     n_label_test: int = 20
     """Labelled test sequences, from the tracker's test split."""
+    untrained_seeds: tuple[int, ...] = (1, 2, 3)
+    """Keys of the randomly initialised trackers read by no-pre-training heads, one head each.
+    The first gives the Table 4.1d row `GRU3DilConvBias_48_no_pretraining`, the others rows
+    `..._no_pretraining_seed<k>`; table `no_pretraining_seeds` has their global IoU, mean and
+    std, and the pre-training gain is also given against that mean, because which random tracker
+    the head reads moves its score by a few hundredths."""
     end_to_end: bool = True
     """Also train the whole GRU3DilConvBias_48 from its random initialisation on the labels (the
     semantic errors back-propagated through the hidden state and time, which the thesis leaves to
@@ -122,6 +128,9 @@ class Config(tracking.OptimiserFields):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got "
                                  f"{getattr(self, name)}")
+        if not self.untrained_seeds or len(set(self.untrained_seeds)) != len(self.untrained_seeds):
+            raise ValueError(f"--untrained-seeds must be one or more distinct integers, got "
+                             f"{list(self.untrained_seeds)}")
         for flag, name, presets in (("--trackers", self.trackers, si_exp.PRESETS),
                                     ("--ms-preset", self.ms_preset, moving_sensor.PRESETS)):
             if name not in presets:
@@ -153,6 +162,7 @@ class Config(tracking.OptimiserFields):
 PRESETS = {
     "smoke": ("Seconds: the smoke trackers, a few sequences and steps.",
               Config(preset="smoke", trackers="smoke", ms_preset="smoke", n_label_train=4,
+                     untrained_seeds=(1, 2),
                      n_label_val=2, n_label_test=2, steps=3, eval_every=2, ckpt_every=2,
                      ms_n_train=4, ms_n_val=2, ms_n_test=3, ms_steps=3, ms_batch_size=2,
                      progress=False)),
@@ -270,16 +280,21 @@ def fit_head(cfg: Config, name: str, tcfg, tracker, head, splits, shown, *, weig
     return params, summary
 
 
-def table_rows(cfg: Config) -> list[tuple[str, str, bool, bool]]:
-    """`(row, model, pre-trained, frozen)` of Table 4.1 (plus the end-to-end row if asked).
+def table_rows(cfg: Config) -> list[tuple[str, str, bool, bool, int | None]]:
+    """`(row, model, pre-trained, frozen, key of the untrained tracker)` of Table 4.1, with one
+    no-pre-training row per `untrained_seeds` (plus the end-to-end row if asked).
 
     Table 4.1d, "no pre-training on tracking", is the same 7x7 head on GRU3DilConvBias_48 left at
-    its random initialisation (key 1), trained like the others: the thesis back-propagates the
+    its random initialisation (keys `untrained_seeds`), trained like the others: the thesis
+    back-propagates the
     classification errors "*only* ... through the classifier's decoder layer" (4.3.4, its
     emphasis) and names back-propagating them "through the hidden state and time" as future work
     (4.3.5). The end-to-end row is that future work, from the same initialisation."""
-    rows = [(m, m, True, True) for m in PRETRAINED] + [(NO_PRETRAINING, SCRATCH, False, True)]
-    return rows + ([(END_TO_END, SCRATCH, False, False)] if cfg.end_to_end else [])
+    first, *more = cfg.untrained_seeds
+    rows = [(m, m, True, True, None) for m in PRETRAINED] + [
+        (NO_PRETRAINING, SCRATCH, False, True, first)]
+    rows += [(f"{NO_PRETRAINING}_seed{k}", SCRATCH, False, True, k) for k in more]
+    return rows + ([(END_TO_END, SCRATCH, False, False, first)] if cfg.end_to_end else [])
 
 
 def table_4_1(cfg: Config, shown) -> tuple[dict, dict, dict, dict]:
@@ -288,10 +303,10 @@ def table_4_1(cfg: Config, shown) -> tuple[dict, dict, dict, dict]:
     weights = semantic.class_weights(splits["train"]["labels"], splits["train"]["label_mask"])
     head = semantic.multiclass_head()
     iou, confusion, preds, training = {}, {}, {}, {}
-    for row, model, pretrained, frozen in table_rows(cfg):
+    for row, model, pretrained, frozen, seed in table_rows(cfg):
         tcfg, tracker = pretrained_tracker(cfg.si, model)
         if not pretrained:
-            tracker = dt.init_params(jax.random.key(1), tcfg)
+            tracker = dt.init_params(jax.random.key(seed), tcfg)
         params, training[row] = fit_head(cfg, row, tcfg, tracker, head, splits, shown,
                                          weights=weights, frozen=frozen)
         test = splits["test"]
@@ -357,18 +372,27 @@ def main(cfg: Config) -> dict:
     gain = {"best_pretrained_minus_no_pretraining": best - iou[NO_PRETRAINING]["global"],
             f"{SCRATCH}_minus_no_pretraining":
                 iou[SCRATCH]["global"] - iou[NO_PRETRAINING]["global"]}
+    untrained = [iou[r]["global"] for r, _, pre, frozen, _ in table_rows(cfg)
+                 if frozen and not pre]
+    untrained_iou = {"seeds": list(cfg.untrained_seeds), "global_iou": untrained,
+             "mean": float(np.mean(untrained)),
+             "std": float(np.std(untrained, ddof=1)) if len(untrained) > 1 else 0.0}
+    gain["best_pretrained_minus_no_pretraining_seed_mean"] = best - untrained_iou["mean"]
+    gain[f"{SCRATCH}_minus_no_pretraining_seed_mean"] = (iou[SCRATCH]["global"]
+                                                          - untrained_iou["mean"])
     if END_TO_END in iou:
         gain[f"{SCRATCH}_minus_end_to_end"] = iou[SCRATCH]["global"] - iou[END_TO_END]["global"]
     tables = {"iou": iou, "binary_dynamic_f1": binary,
               "confusion": {r: c.tolist() for r, c in confusion.items()},
-              "pretraining_gain_global_iou": gain,
+              "pretraining_gain_global_iou": gain, "no_pretraining_seeds": untrained_iou,
               "semantic_f1_5_5": {"dataset2/GRU3_VO_semantic": {
                   "mean_f1": float(np.mean(f1)), "blanked_mean_f1": float(f1[:, ~ms_shown].mean()),
                   "shown_mean_f1": float(f1[:, ms_shown].mean())}}}
     _figures(cfg, out, confusion, preds, binary_preds, curves, shown)
     runtime = time.perf_counter() - t0
     path = results.write_metrics(
-        out, experiment=EXPERIMENT, preset=cfg.preset, seeds=[cfg.si.data_seed, 0],
+        out, experiment=EXPERIMENT, preset=cfg.preset,
+        seeds=[cfg.si.data_seed, 0, *cfg.untrained_seeds],
         runtime_s=runtime, curves=curves, tables=tables, config=cfg,
         extra={"training": training,
                "grid": f"junction {cfg.si.grid_size} x {cfg.si.grid_size} cells of "
@@ -387,7 +411,8 @@ def main(cfg: Config) -> dict:
 
 
 def _figures(cfg, out, confusion, preds, binary_preds, curves, shown) -> None:
-    _plot_confusions(out / "fig4_14_confusion.png", confusion)
+    _plot_confusions(out / "fig4_14_confusion.png",
+                     {r: c for r, c in confusion.items() if "_seed" not in r})
     test = binary_preds["test"]
     labelled = test["label_mask"][0] > 0
     rows = {"ground truth": np.where(labelled, test["labels"][0], -1)}
@@ -453,7 +478,9 @@ def _plot_labels(path, rows: dict, colours, labels, shown, title, every: int = 2
             ax.set_yticks([])
             if r == 0:
                 ax.set_title(f"t={t + 1}" + ("" if shown[t] else " (blank)"), fontsize=7)
-        axes[r, 0].set_ylabel(name, fontsize=7)
+        label = name.replace("_no_pretraining", "\nno pre-training").replace("_end_to_end",
+                                                                            "\nend to end")
+        axes[r, 0].set_ylabel(label, fontsize=7)
     handles = [plt.Rectangle((0, 0), 1, 1, color=col) for col in colours]
     fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=7, frameon=False)
     fig.suptitle(title, fontsize=9)

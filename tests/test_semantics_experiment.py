@@ -10,7 +10,8 @@ import pytest
 from experiments import results, semantics
 
 ROWS = ("GRU3DilConvBias_48", "GRU3DilConv_48", "GRU3DilConvBias_16",
-        "GRU3DilConvBias_48_no_pretraining", "GRU3DilConvBias_48_end_to_end")
+        "GRU3DilConvBias_48_no_pretraining", "GRU3DilConvBias_48_no_pretraining_seed2",
+        "GRU3DilConvBias_48_end_to_end")
 COLUMNS = ("background", "pedestrian", "cyclist", "vehicle", "global")
 
 
@@ -43,6 +44,16 @@ def test_smoke_writes_spec_results(smoke):
     assert gain["best_pretrained_minus_no_pretraining"] == pytest.approx(
         max(iou[m]["global"] for m in semantics.PRETRAINED)
         - iou["GRU3DilConvBias_48_no_pretraining"]["global"])
+    # Smoke reads two untrained trackers (keys 1 and 2); the mean row pools their global IoU.
+    untrained = record["tables"]["no_pretraining_seeds"]
+    both = [iou["GRU3DilConvBias_48_no_pretraining"]["global"],
+            iou["GRU3DilConvBias_48_no_pretraining_seed2"]["global"]]
+    assert untrained["seeds"] == [1, 2] and untrained["global_iou"] == pytest.approx(both)
+    assert untrained["mean"] == pytest.approx(np.mean(both))
+    assert untrained["std"] == pytest.approx(np.std(both, ddof=1))
+    assert gain["GRU3DilConvBias_48_minus_no_pretraining_seed_mean"] == pytest.approx(
+        iou["GRU3DilConvBias_48"]["global"] - np.mean(both))
+    assert record["seeds"] == [0, 0, 1, 2]
     curve = record["curves"]["dataset2/GRU3_VO_semantic"]
     ms = cfg.ms
     assert len(curve["f1_mean"]) == len(curve["f1_std"]) == ms.seq_len
@@ -60,13 +71,16 @@ def test_no_pretraining_row_is_the_frozen_random_tracker():
     """Table 4.1d keeps the thesis's procedure (errors only reach the head, 4.3.4) on an untrained
     tracker; only the extra end-to-end row trains the tracker, and it can be left out."""
     _, cfg = semantics.PRESETS["quick"]
-    rows = {row: (model, pretrained, frozen)
-            for row, model, pretrained, frozen in semantics.table_rows(cfg)}
-    assert rows["GRU3DilConvBias_48_no_pretraining"] == ("GRU3DilConvBias_48", False, True)
-    assert rows["GRU3DilConvBias_48_end_to_end"] == ("GRU3DilConvBias_48", False, False)
-    assert all(rows[m] == (m, True, True) for m in semantics.PRETRAINED)
-    short = [r[0] for r in semantics.table_rows(dataclasses.replace(cfg, end_to_end=False))]
-    assert short == [*semantics.PRETRAINED, "GRU3DilConvBias_48_no_pretraining"]
+    rows = {row: spec for row, *spec in semantics.table_rows(cfg)}
+    no_pre = "GRU3DilConvBias_48_no_pretraining"
+    assert rows[no_pre] == ["GRU3DilConvBias_48", False, True, 1]
+    assert rows[f"{no_pre}_seed2"] == ["GRU3DilConvBias_48", False, True, 2]
+    assert rows[f"{no_pre}_seed3"] == ["GRU3DilConvBias_48", False, True, 3]
+    assert rows["GRU3DilConvBias_48_end_to_end"] == ["GRU3DilConvBias_48", False, False, 1]
+    assert all(rows[m] == [m, True, True, None] for m in semantics.PRETRAINED)
+    short = [r[0] for r in semantics.table_rows(
+        dataclasses.replace(cfg, end_to_end=False, untrained_seeds=(5,)))]
+    assert short == [*semantics.PRETRAINED, no_pre]
 
 
 def test_class_labels_follow_semantic_convention():
@@ -81,6 +95,7 @@ def test_class_labels_follow_semantic_convention():
     (["smoke", "--steps", "0"], "--steps must be >= 1, got 0"),
     (["smoke", "--trackers", "nope"], "--trackers must be one of"),
     (["smoke", "--n-label-train", "999"], "--n-label-train must be <= 6"),
+    (["smoke", "--untrained-seeds", "1", "1"], "--untrained-seeds must be one or more distinct"),
 ])
 def test_cli_rejects_bad_values(args, match, capsys):
     with pytest.raises(SystemExit) as exit_info:
