@@ -54,7 +54,7 @@ from experiments import static_intersection as si_exp
 
 EXPERIMENT = "semantics"
 PRETRAINED = ("GRU3DilConvBias_48", "GRU3DilConv_48", "GRU3DilConvBias_16")
-SCRATCH = "GRU3DilConvBias_48"  # the no-pre-training row of Table 4.1 (and the end-to-end row)
+SCRATCH = "GRU3DilConvBias_48"  # model of the no-pre-training and end-to-end rows
 NO_PRETRAINING = f"{SCRATCH}_no_pretraining"  # Table 4.1d: head on the frozen random tracker
 END_TO_END = f"{SCRATCH}_end_to_end"  # beyond the thesis: the whole network trained on labels
 BINARY = ("GRU3DilConvBias_48", "GRU3DilConv_48")  # thesis 4.3.5
@@ -287,10 +287,10 @@ def table_rows(cfg: Config) -> list[tuple[str, str, bool, bool, int | None]]:
 
     Table 4.1d, "no pre-training on tracking", is the same 7x7 head on GRU3DilConvBias_48 left at
     its random initialisation (keys `untrained_seeds`), trained like the others: the thesis
-    back-propagates the
-    classification errors "*only* ... through the classifier's decoder layer" (4.3.4, its
-    emphasis) and names back-propagating them "through the hidden state and time" as future work
-    (4.3.5). The end-to-end row is that future work, from the same initialisation."""
+    back-propagates the classification errors "*only* ... through the classifier's decoder
+    layer" (4.3.4, its emphasis) and names back-propagating them "through the hidden state and
+    time" as future work (4.3.5). The end-to-end row is that future work, from the same
+    initialisation as the first no-pre-training row."""
     first, *more = cfg.untrained_seeds
     rows = [(m, m, True, True, None) for m in PRETRAINED] + [
         (NO_PRETRAINING, SCRATCH, False, True, first)]
@@ -376,8 +376,8 @@ def main(cfg: Config) -> dict:
     untrained = [iou[r]["global"] for r, _, pre, frozen, _ in table_rows(cfg)
                  if frozen and not pre]
     untrained_iou = {"seeds": list(cfg.untrained_seeds), "global_iou": untrained,
-             "mean": float(np.mean(untrained)),
-             "std": float(np.std(untrained, ddof=1)) if len(untrained) > 1 else 0.0}
+                     "mean": float(np.mean(untrained)),
+                     "std": float(np.std(untrained, ddof=1)) if len(untrained) > 1 else 0.0}
     gain["best_pretrained_minus_no_pretraining_seed_mean"] = best - untrained_iou["mean"]
     gain[f"{SCRATCH}_minus_no_pretraining_seed_mean"] = (iou[SCRATCH]["global"]
                                                           - untrained_iou["mean"])
