@@ -160,8 +160,10 @@ class Config(tracking.OptimiserFields):
 
 
 PRESETS = {
+    # smoke: as many labelled training as validation sequences, so that both recordings have one
+    # length and share one simulator compile.
     "smoke": ("Seconds: the smoke trackers, a few sequences and steps.",
-              Config(preset="smoke", trackers="smoke", ms_preset="smoke", n_label_train=4,
+              Config(preset="smoke", trackers="smoke", ms_preset="smoke", n_label_train=2,
                      untrained_seeds=(1, 2),
                      n_label_val=2, n_label_test=2, steps=3, eval_every=2, ckpt_every=2,
                      ms_n_train=4, ms_n_val=2, ms_n_test=3, ms_steps=3, ms_batch_size=2,
