@@ -574,8 +574,9 @@ def observe(state: State, cfg: IntersectionConfig, params: IntersectionParams,
     if key is not None:
         # Circles (pedestrians, poles) come first in the scene, then 4 segments per rectangle.
         vehicle = np.isin(kinds[rect], (CAR, BUS))
+        buildings = np.zeros(len(blocks), bool)
         on_vehicle = np.concatenate([np.zeros(len(c_rad), bool),
-                                     np.repeat(np.concatenate([vehicle, np.zeros(4, bool)]), 4)])
+                                     np.repeat(np.concatenate([vehicle, buildings]), 4)])
         drop = jnp.where(jnp.asarray(on_vehicle)[hit], params.drop_vehicle, params.drop_other)
         ranges = imperfect(key, ranges, drop, params.max_range, params.range_noise,
                            params.p_mixed, params.edge_gap)
@@ -587,9 +588,9 @@ def observe(state: State, cfg: IntersectionConfig, params: IntersectionParams,
         _rect_cover(cells, r_xy, r_head, r_len, r_wid, margin) & r_valid,
         _circle_cover(cells, c_xy, c_rad, margin) & c_valid], -1)
     moving = state.active & (state.v > params.moving_speed)
-    shape_class = np.concatenate([KIND_CLASS[kinds[rect]], np.full(4, STATIC),
+    shape_class = np.concatenate([KIND_CLASS[kinds[rect]], np.full(len(blocks), STATIC),
                                   KIND_CLASS[kinds[ped]], np.full(len(poles), STATIC)])
-    shape_moving = jnp.concatenate([moving[rect], jnp.zeros(4, bool), moving[ped],
+    shape_moving = jnp.concatenate([moving[rect], jnp.zeros(len(blocks), bool), moving[ped],
                                     jnp.zeros(len(poles), bool)])
     target, classes, dynamic = _labels(cover, jnp.asarray(shape_class), shape_moving)
     return Frame(visible=visible, occupied=occupied, target=target, classes=classes,
