@@ -7,10 +7,10 @@ import pytest
 from experiments import moving_sensor, results
 
 
-def test_moving_sensor_smoke_writes_spec_results(tmp_path):
+def test_moving_sensor_smoke_writes_spec_results(tmp_path, smoke_ckpt_root):
     _, cfg = moving_sensor.PRESETS["smoke"]
     cfg = cfg.__class__(**{**cfg.__dict__, "out": str(tmp_path / "r"),
-                           "ckpt_root": str(tmp_path / "c")})
+                           "ckpt_root": str(smoke_ckpt_root)})
     record = moving_sensor.main(cfg)
     on_disk = json.loads((tmp_path / "r/moving_sensor/smoke/metrics.json").read_text())
     assert on_disk == record

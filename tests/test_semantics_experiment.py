@@ -16,10 +16,10 @@ COLUMNS = ("background", "pedestrian", "cyclist", "vehicle", "global")
 
 
 @pytest.fixture(scope="module")
-def smoke(tmp_path_factory):
+def smoke(tmp_path_factory, smoke_ckpt_root):
     root = tmp_path_factory.mktemp("sem")
     _, cfg = semantics.PRESETS["smoke"]
-    cfg = dataclasses.replace(cfg, out=str(root / "r"), ckpt_root=str(root / "c"))
+    cfg = dataclasses.replace(cfg, out=str(root / "r"), ckpt_root=str(smoke_ckpt_root))
     return cfg, semantics.main(cfg), root
 
 
