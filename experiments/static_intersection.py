@@ -1,10 +1,11 @@
 """Chapter 4 architecture study: the twelve trackers of Fig 4.8 trained self-supervised on the
 static-laser junction of `sims.intersection`, beside the two classical baselines (the model-free
 tracking pipeline, tuned on training sequences only, and the last observed state). Reproduces
-Fig 4.8 (a, b, c: F1 mean +-1 std over the 10 blanked steps = 1.25 s, parameter counts in the
-legends), Fig 4.9 (the output with no input at all: the learned static map) and a TP/FP/FN sequence.
+Fig 4.8 (a, b, c: F1 mean +-1 std over the 10 blanked steps = 1.25 s, parameter counts and
+training steps in the legends), Fig 4.9 (the output with no input at all: the learned static
+map) and a TP/FP/FN sequence.
 
-    python -m experiments.static_intersection            # 'quick' (about 35 min on 2 CPU cores)
+    python -m experiments.static_intersection            # 'quick' (about an hour on 2 CPU cores)
     python -m experiments.static_intersection smoke      # seconds; used by the tests
     python -m experiments.static_intersection paper      # thesis scale (GPU advised)
     python -m experiments.static_intersection converged --models RNN16_encoder GRU3DilConvBias_48
@@ -21,11 +22,17 @@ Cost of one quick training step (batch 2, 50 x 50, 20 frames, forward + backward
 the 2 CPU cores while one or two other training jobs shared them, in seconds: RNN16_encoder 0.20,
 RNN48_encoder 1.71, RNN48 1.49, RNN48_split 0.68, GRU3_16_ker3 0.66, GRU3_16_ker5 1.09,
 GRU3_16_ker7 1.83, GRU3DilConv_16 0.65, GRU3DilConv_16_A 0.99, GRU3DilConvBias_16 0.79,
-GRU3DilConv_48 0.74, GRU3DilConvBias_48 0.84; hence 200 steps each (the committed quick run
-trained 9 models in 27 min on one core while the other 3 took 8 min on the other). 200 steps
-converge no model. `converged` is `quick` trained on, up to 1500 steps, until the validation loss
-has not improved for 6 evaluations (300 steps); it shares quick's data and trajectory, so it can
-start from quick's step-200 checkpoints copied into `checkpoints/static_intersection/converged/`.
+GRU3DilConv_48 0.74, GRU3DilConvBias_48 0.84; hence 200 steps per GRU (all twelve models'
+first 200 steps took 27 min on one core for 9 of them and 8 min on the other for 3). 200 steps
+converge no model, and the sigmoid RNNs (RNNS) have not yet learnt to copy the frames they are
+shown, so quick gives them `rnn_steps=1500` with `rnn_patience=6`: `converged`'s budget, on the
+same trajectory (see docs/design.md). A fresh quick run is therefore about an hour on 2 CPU cores
+(the RNNs' 1500 steps took 57 min on one core); `--rnn-steps 200` gives the 35-minute run of 200
+steps per model. `converged` is `quick`
+trained on, up to 1500 steps, until the validation loss has not improved for 6 evaluations
+(300 steps); it shares quick's data and trajectory, so it can start from quick's step-200
+checkpoints copied into `checkpoints/static_intersection/converged/` (and quick's RNNs can restore
+converged's).
 `long` is the same on the ideal junction (`--ideal-junction`: one size per class, no runners or
 slow cyclists, an ideal laser) with quick's patience of 3, the setting its committed results were
 trained on before the junction gained those; it can start from the step-200 checkpoints of
@@ -68,6 +75,8 @@ PANELS = {  # thesis Fig 4.8
           ("GRU3DilConv_16", "GRU3DilConvBias_16", "GRU3DilConv_48", "GRU3DilConvBias_48")),
 }
 BASELINES = ("model_free_tracker", "last_observed")
+RNNS = tuple(n for n in ARCHITECTURES if any(s.kind == "rnn" for s in dt.build(n).layers))
+"""The sigmoid RNNs of Fig 4.8a (original Deep Tracking cells); `Config.rnn_steps` budgets them."""
 
 
 @dataclass(frozen=True)
@@ -102,6 +111,12 @@ class Config(tracking.TrainingFields):
     """Training sequences the model-free tracker's parameters are tuned on."""
     static_map_steps: int = 20
     """Fig 4.9: filter steps run on all-blanked input before showing the output."""
+    rnn_steps: int | None = None
+    """Step budget of the sigmoid RNNs (RNNS: Fig 4.8a's RNN16_encoder, RNN48_encoder, RNN48,
+    RNN48_split); None = `steps`. They learn several times more slowly than the GRUs (quick at
+    200 steps: shown-frame F1 0.45-0.92 against 0.98-0.99), so `quick` gives them 1500."""
+    rnn_patience: int | None = None
+    """Early-stopping patience (validations) of the sigmoid RNNs; None = `patience`."""
     ideal_junction: bool = False
     """Simulate `sims.intersection.IntersectionParams.ideal()`: one size and speed range per
     class and an ideal laser (the junction before per-agent sizes, runners, slow cyclists and
@@ -117,6 +132,10 @@ class Config(tracking.TrainingFields):
         if not 1 <= self.shown < self.seq_len:
             raise ValueError(f"--shown must be in [1, seq_len - 1] = [1, {self.seq_len - 1}], "
                              f"got {self.shown}")
+        for name in ("rnn_steps", "rnn_patience"):
+            if getattr(self, name) is not None and getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1 or None, got "
+                                 f"{getattr(self, name)}")
         if not self.cell_size > 0:
             raise ValueError(f"--cell-size must be > 0, got {self.cell_size}")
         if not self.blanked_mask.any():
@@ -126,6 +145,15 @@ class Config(tracking.TrainingFields):
         if unknown or not self.models:
             raise ValueError(f"--models must be a non-empty subset of the Fig 4.8 names; unknown "
                              f"{sorted(unknown)}; known: {list(ARCHITECTURES)}")
+
+    def model_config(self, name: str) -> "Config":
+        """The config model `name` trains under: `rnn_steps` / `rnn_patience` replace `steps` /
+        `patience` for the sigmoid RNNs (RNNS); every other field, the seeds and optimiser among
+        them, is shared, so a budget only decides where one trajectory stops."""
+        if name not in RNNS:
+            return self
+        return dataclasses.replace(self, steps=self.rnn_steps or self.steps,
+                                   patience=self.rnn_patience or self.patience)
 
     @property
     def out_dir(self) -> pathlib.Path:
@@ -160,23 +188,27 @@ class Config(tracking.TrainingFields):
 
 _QUICK = Config(preset="quick", grid_size=50, cell_size=0.4, n_train=300, n_val=16, n_test=100,
                 seq_len=20, steps=200, batch_size=2, optimizer="adam", learning_rate=3e-3,
-                grad_clip=1.0, eval_every=50, patience=3, ckpt_every=50, n_tune=40)
+                grad_clip=1.0, eval_every=50, patience=3, ckpt_every=50, n_tune=40,
+                rnn_steps=1500, rnn_patience=6)
 PRESETS = {
     "smoke": ("Seconds: a 24 x 24 grid of 0.8 m, 8-frame sequences, two models, a few steps.",
               Config(preset="smoke", models=("RNN16_encoder", "GRU3DilConvBias_16"),
                      grid_size=24, cell_size=0.8, n_train=6, n_val=2, n_test=4, seq_len=8,
                      shown=4, blanked=4, steps=4, batch_size=2, optimizer="adam",
                      learning_rate=3e-3, eval_every=2, ckpt_every=2, n_tune=2,
-                     static_map_steps=3, progress=False)),
-    "quick": ("Default, ~25-45 min on 2 CPU cores: 50 x 50 cells of 0.4 m (the thesis area at "
-              "half resolution), one 10/10 period, 300 training sequences, Adam.", _QUICK),
+                     static_map_steps=3, progress=False, rnn_steps=6)),
+    "quick": ("Default, ~1 h on 2 CPU cores: 50 x 50 cells of 0.4 m (the thesis area "
+              "at half resolution), one 10/10 period, 300 training sequences, Adam, 200 steps "
+              "per GRU and up to 1500 per sigmoid RNN.", _QUICK),
     "converged": ("The quick study trained on until the validation loss has not improved for "
                   "300 steps (at most 1500 steps; 5-60 min per model on 2 CPU cores, hours for "
                   "all twelve: choose --models).",
-                  dataclasses.replace(_QUICK, preset="converged", steps=1500, patience=6)),
+                  dataclasses.replace(_QUICK, preset="converged", steps=1500, patience=6,
+                                      rnn_steps=None, rnn_patience=None)),
     "long": ("The quick study on the ideal junction trained on to early stopping (at most 1500 "
              "steps; 5-45 min per model on 2 CPU cores, hours for all twelve: choose --models).",
-             dataclasses.replace(_QUICK, preset="long", steps=1500, ideal_junction=True)),
+             dataclasses.replace(_QUICK, preset="long", steps=1500, ideal_junction=True,
+                                 rnn_steps=None, rnn_patience=None)),
     "paper": ("Thesis scale: 100 x 100 at 0.2 m, 40 frames (10/10 twice), 65 min train / 10 min "
               "test at 8 Hz, Adagrad 0.01, batch 1, early stopping.",
               Config(preset="paper")),
@@ -245,7 +277,7 @@ def trained_tracker(cfg: Config, name: str) -> tuple[dt.TrackerConfig, dict, lis
     checkpointed) if absent. Returns `(tracker config, params, per-run training summaries)`."""
     data = make_datasets(cfg)
     tcfg = tracker_config(cfg, name, base_rate(data["train"]))
-    params, runs = tracking.train_and_select(cfg, tcfg, data, cfg.shown_mask,
+    params, runs = tracking.train_and_select(cfg.model_config(name), tcfg, data, cfg.shown_mask,
                                              _ckpt_base(cfg, name))
     return tcfg, params, runs
 
@@ -313,7 +345,7 @@ def main(cfg: Config) -> dict:
     test, blanked = data["test"], cfg.blanked_mask
     curves, probs, f1s = {}, {}, {}
     tables = {"blanked_mean_f1": {}, "shown_mean_f1": {}, "params": {}, "epochs_to_converge": {},
-              "train_wall_s": {}, "timing_ms": {}, "f1_by_horizon": {}}
+              "steps_run": {}, "train_wall_s": {}, "timing_ms": {}, "f1_by_horizon": {}}
     training, trained = {}, {}
     for name in cfg.models:
         tcfg, params, runs = trained_tracker(cfg, name)
@@ -324,6 +356,7 @@ def main(cfg: Config) -> dict:
             "best_val_loss"] else np.inf)
         tables["params"][name] = dt.count_params(params)
         tables["epochs_to_converge"][name] = best["epochs_to_converge"]
+        tables["steps_run"][name] = best["steps_run"]
         tables["train_wall_s"][name] = sum(r["train_wall_s"] for r in runs)
         tables["timing_ms"][name] = filter_timing(tcfg, params, cfg.blanked)
         training[name] = runs
@@ -374,8 +407,8 @@ def _figures(cfg, out, curves, tables, trained, test, probs, train_data) -> None
         chosen = [m for m in models if m in cfg.models]
         if not chosen:
             continue
-        shown = {f"{m} ({tables['params'][m]:,} p.)": curves[f"intersection/{m}"]
-                 for m in chosen}
+        shown = {f"{m} ({tables['params'][m]:,} p., {tables['steps_run'][m]} steps)":
+                 curves[f"intersection/{m}"] for m in chosen}
         shown.update({b.replace("_", " "): curves[f"intersection/{b}"] for b in BASELINES})
         figures.plot_f1_curves(out / f"fig4_8{panel}.png", _blanked_only(cfg, shown),
                                f"Fig 4.8({panel}): {title}", xlabel="blanked step (1/8 s)")

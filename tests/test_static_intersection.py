@@ -13,10 +13,10 @@ from experiments import static_intersection as si_exp
 
 
 @pytest.fixture(scope="module")
-def smoke(tmp_path_factory):
+def smoke(tmp_path_factory, smoke_ckpt_root):
     root = tmp_path_factory.mktemp("si")
     _, cfg = si_exp.PRESETS["smoke"]
-    cfg = dataclasses.replace(cfg, out=str(root / "r"), ckpt_root=str(root / "c"))
+    cfg = dataclasses.replace(cfg, out=str(root / "r"), ckpt_root=str(smoke_ckpt_root))
     return cfg, si_exp.main(cfg), root
 
 
@@ -46,6 +46,7 @@ def test_smoke_writes_spec_results(smoke):
     for m in cfg.models:
         assert tables["params"][m] > 0 and np.isfinite(tables["epochs_to_converge"][m])
         assert tables["timing_ms"][m]["step_ms"] > 0
+        assert tables["steps_run"][m] == record["training"][m][0]["steps_run"]
     assert set(tables["beats_model_free_beyond_step_1"]) == set(cfg.models)
     assert record["model_free_tuning"]["tuned_on"].endswith("training sequences")
 
@@ -57,7 +58,10 @@ def test_smoke_figures_and_restore(smoke):
                     "sequence_test_0.png"]
     # Restoring the trained tracker from the checkpoints gives the same test predictions.
     tcfg, params, runs = si_exp.trained_tracker(cfg, "RNN16_encoder")
-    assert runs[0]["steps_run"] == cfg.steps and tcfg.grid_shape == (cfg.grid_size,) * 2
+    # The sigmoid RNN trains to its own budget, the GRU to `steps`.
+    assert cfg.rnn_steps != cfg.steps and runs[0]["steps_run"] == cfg.rnn_steps
+    assert record["training"]["GRU3DilConvBias_16"][0]["steps_run"] == cfg.steps
+    assert tcfg.grid_shape == (cfg.grid_size,) * 2
     assert dt.count_params(params) == record["tables"]["params"]["RNN16_encoder"]
 
 
@@ -74,6 +78,7 @@ def test_horizon_and_schedule():
     (["smoke", "--shown", "30"], r"--shown must be in \[1, seq_len - 1\]"),
     (["smoke", "--cell-size", "0"], "--cell-size must be > 0"),
     (["smoke", "--models", "GRU3_VO"], "--models must be a non-empty subset"),
+    (["smoke", "--rnn-steps", "0"], "--rnn-steps must be >= 1 or None, got 0"),
 ])
 def test_cli_rejects_bad_values(args, match, capsys):
     with pytest.raises(SystemExit) as exit_info:
@@ -90,15 +95,17 @@ def test_cli_default_preset_is_quick():
 
 def test_long_preset_continues_quick_trajectory():
     """`long` may resume the checkpoints of `quick --ideal-junction` (it is that run trained on):
-    it must differ from quick only in name, steps and junction, and the training config it builds
-    must agree on every field a checkpoint is keyed by."""
+    it must differ from quick only in name, steps, junction and the RNN budget (long gives the
+    RNNs its own steps and patience), and the training config it builds must agree on every field
+    a checkpoint is keyed by."""
     import dataclasses
 
     from dtrack import train
     quick, long = si_exp.PRESETS["quick"][1], si_exp.PRESETS["long"][1]
     diff = {f.name for f in dataclasses.fields(quick)
             if getattr(quick, f.name) != getattr(long, f.name)}
-    assert diff == {"preset", "steps", "ideal_junction"} and long.steps > quick.steps
+    assert diff == {"preset", "steps", "ideal_junction", "rnn_steps", "rnn_patience"}
+    assert long.steps > quick.steps and long.rnn_steps is long.rnn_patience is None
     assert long.ideal_junction and not quick.ideal_junction
     tq, tl = quick.train_config(0), long.train_config(0)
     assert all(getattr(tq, f) == getattr(tl, f) for f in train._TRAJECTORY_FIELDS)
@@ -106,10 +113,15 @@ def test_long_preset_continues_quick_trajectory():
     conv = si_exp.PRESETS["converged"][1]
     diff = {f.name for f in dataclasses.fields(quick)
             if getattr(quick, f.name) != getattr(conv, f.name)}
-    assert diff == {"preset", "steps", "patience"} and conv.steps > quick.steps
-    assert conv.patience > quick.patience
+    assert diff == {"preset", "steps", "patience", "rnn_steps", "rnn_patience"}
+    assert conv.steps > quick.steps and conv.patience > quick.patience
     tc = conv.train_config(0)
     assert all(getattr(tq, f) == getattr(tc, f) for f in train._TRAJECTORY_FIELDS)
+    # quick's sigmoid RNNs train exactly as converged's (budget and patience too), its GRUs not.
+    for name in si_exp.ARCHITECTURES:
+        same = quick.model_config(name).train_config(0) == conv.model_config(name).train_config(0)
+        assert same == (name in si_exp.RNNS)
+    assert si_exp.RNNS == ("RNN16_encoder", "RNN48_encoder", "RNN48", "RNN48_split")
 
 
 def test_recording_is_one_continuous_scene_cut_into_sequences():
