@@ -44,7 +44,12 @@ def _check(x: jax.Array, w: jax.Array) -> None:
 
 def conv2d_reference(x: jax.Array, w: jax.Array, dilation: int = 1) -> jax.Array:
     """Plain `lax.conv_general_dilated` with 'same' padding; autodiff by JAX. Same contract as
-    `conv2d`."""
+    `conv2d`.
+
+    Use it for convolutions applied outside a loop to a whole stacked sequence (the semantic
+    heads): there XLA:CPU runs JAX's own gradient convolutions several times faster than
+    `conv2d`'s, whose weight gradient then is one 'VALID' convolution with an H x W kernel
+    (`python -m experiments.benchmark_tracking`, table `semantic_head`)."""
     _check(x, w)
     lead = x.shape[:-3]
     x4 = x.reshape((-1,) + x.shape[-3:])

@@ -41,7 +41,7 @@ import numpy as np
 from dtrack import filter as dt
 from dtrack import metrics as _metrics
 from dtrack.configs import TrackerConfig
-from dtrack.conv import conv2d
+from dtrack.conv import conv2d_reference
 from dtrack.losses import masked_bce
 from dtrack.train import FitResult, TrainConfig, fit
 
@@ -138,11 +138,15 @@ def init_head(key: jax.Array, head: HeadConfig, n_in: int) -> dict:
 
 def apply_head(params: dict, head: HeadConfig, feats: jax.Array) -> jax.Array:
     """Logits from features `(..., H, W, C)`: `(..., H, W, K)` for 'softmax', `(..., H, W)` (of
-    DYNAMIC) for the binary heads."""
+    DYNAMIC) for the binary heads.
+
+    The head runs once on the stacked states of every step, outside the tracker's `lax.scan`, so
+    it uses JAX's own convolution gradients (`dtrack.conv.conv2d_reference`), which XLA:CPU runs
+    faster there than `conv2d`'s scan-friendly ones."""
     x = feats
     if head.kind == "mlp":
-        x = jax.nn.sigmoid(conv2d(x, params["hidden"]["w"]) + params["hidden"]["b"])
-    logits = conv2d(x, params["out"]["w"]) + params["out"]["b"]
+        x = jax.nn.sigmoid(conv2d_reference(x, params["hidden"]["w"]) + params["hidden"]["b"])
+    logits = conv2d_reference(x, params["out"]["w"]) + params["out"]["b"]
     return logits[..., 0] if head.binary else logits
 
 

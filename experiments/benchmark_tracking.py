@@ -11,6 +11,9 @@ experiments.moving_sensor on the 45 x 45 grid:
     has for them), the same unrolled loop with our conv, and lax.scan with JAX's own gradients
     (the design this package avoids);
   * one filter step forward at batch 1 (what a robot pays per scan) and a 10-step prediction;
+  * one training step of a frozen-tracker semantic head (experiments.semantics quick: a 7x7
+    softmax head on GRU3DilConvBias_48's 144 stacked maps at 50 x 50, batch 2, 20 frames), with
+    JAX's own convolution gradients as shipped against dtrack.conv.conv2d's custom VJP;
   * simulator throughput (sequences / s, batches of 32).
 Ratios are against the reference from the same run, so they hold on other machines too.
 Writes results/benchmark_tracking/<preset>/metrics.json.
@@ -24,7 +27,7 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
-from dtrack import cell, conv
+from dtrack import cell, conv, semantic
 from dtrack import filter as dt
 from experiments import results, tracking
 from experiments.moving_sensor import PRESETS as MS_PRESETS
@@ -49,13 +52,20 @@ class Config:
     scan_lax_sizes: tuple[str, ...] = ("smoke", "quick")
     """Sizes at which the slow lax.scan + JAX-gradient variant is also timed (it takes minutes
     per step at the paper size on 2 CPU cores)."""
+    head_grid: int = 50
+    """Grid side of the semantic-head measurement (experiments.semantics quick: 50)."""
+    head_features: int = 144
+    """Hidden maps the head reads (GRU3DilConvBias_48: 3 x 48)."""
+    head_batch: int = 2
+    """Sequences per head training step (experiments.semantics quick: 2)."""
     out: str = "results"
     """Root folder of the results."""
 
 
 PRESETS = {
     "smoke": ("Seconds: tiny sizes.", Config(preset="smoke", sizes=("smoke",), batch_size=1,
-                                             seq_len=4, repeats=1)),
+                                             seq_len=4, repeats=1, head_grid=8,
+                                             head_features=8, head_batch=1)),
     "quick": ("Default: both model sizes at batch 4.", Config()),
 }
 
@@ -102,6 +112,36 @@ def _forward_times(cfg: Config, tcfg, params) -> dict:
                                                         repeats=cfg.repeats)}
 
 
+def _head_step_times(cfg: Config) -> dict:
+    """Seconds per value-and-gradient of a 7x7 softmax head on stacked hidden states, with the
+    head's convolution as shipped (JAX's gradients) and with dtrack.conv.conv2d."""
+    shape = (cfg.head_batch, cfg.seq_len, cfg.head_grid, cfg.head_grid)
+    k1, k2, k3 = jax.random.split(jax.random.key(2), 3)
+    hidden = jax.random.uniform(k1, (*shape, cfg.head_features))
+    labels = jax.random.randint(k2, shape, 0, 4)
+    mask = (jax.random.uniform(k3, shape) < 0.05).astype(jnp.float32)
+    head = semantic.multiclass_head()
+    params = semantic.init_head(jax.random.key(3), head, cfg.head_features)
+
+    def loss(p, h, y, m):
+        return semantic.weighted_cross_entropy(semantic.apply_head(p, head, h), y, m)
+
+    out = {}
+    for name, conv_fn in (("lax_conv", conv.conv2d_reference), ("custom_conv", conv.conv2d)):
+        semantic.conv2d_reference = conv_fn  # apply_head looks it up at trace time
+        try:
+            grad = jax.jit(jax.value_and_grad(loss))
+            out[f"train_step_s/{name}"] = tracking.timed(grad, params, hidden, labels, mask,
+                                                         repeats=cfg.repeats)
+        finally:
+            semantic.conv2d_reference = conv.conv2d_reference
+    out["ratio_to_lax_conv/custom_conv"] = (out["train_step_s/custom_conv"]
+                                            / out["train_step_s/lax_conv"])
+    out.update({"batch_size": cfg.head_batch, "seq_len": cfg.seq_len, "grid": cfg.head_grid,
+                "features": cfg.head_features, "kernel": head.kernel})
+    return out
+
+
 def _simulator_rate(cfg: Config) -> float:
     sim_cfg = ms.MovingSensorConfig(dataset=2, seq_len=cfg.seq_len)
     keys = ms.dataset_keys(1, "train", 32)
@@ -128,6 +168,9 @@ def main(cfg: Config) -> dict:
                     "batch_size": cfg.batch_size, "seq_len": cfg.seq_len})
         tables[f"GRU3_VO_{size}"] = row
         print(size, {k: round(v, 4) for k, v in row.items()}, flush=True)
+    tables["semantic_head"] = _head_step_times(cfg)
+    print("semantic_head", {k: round(v, 4) for k, v in tables["semantic_head"].items()},
+          flush=True)
     tables["simulator"] = {"sequences_per_s": _simulator_rate(cfg)}
     print("simulator", tables["simulator"])
     out = pathlib.Path(cfg.out) / EXPERIMENT / cfg.preset

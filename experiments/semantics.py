@@ -10,7 +10,7 @@ the binary static/dynamic F1 of 4.3.5, Fig 4.14 (row- and column-normalised conf
 Fig 4.12 (a coloured example sequence) and Fig 5.27 (two-layer static/dynamic decoder on the
 frozen GRU3_VO tracker of the moving-sensor Dataset 2: F1 mean +-1 std over the 20 steps).
 
-    python -m experiments.semantics             # 'quick' (about 54 min on one core, after
+    python -m experiments.semantics             # 'quick' (about 15 min on one core, after
                                                 #  python -m experiments.static_intersection)
     python -m experiments.semantics smoke       # seconds; used by the tests
     python -m experiments.semantics paper
@@ -168,8 +168,8 @@ PRESETS = {
                      n_label_val=2, n_label_test=2, steps=3, eval_every=2, ckpt_every=2,
                      ms_n_train=4, ms_n_val=2, ms_n_test=3, ms_steps=3, ms_batch_size=2,
                      progress=False)),
-    "quick": ("Default, ~55 min on one CPU core: quick trackers, 1000 / 400 labelled scans, "
-              "Adam; --no-end-to-end --untrained-seeds 1 saves about 20 min.",
+    "quick": ("Default, ~15 min on one CPU core: quick trackers, 1000 / 400 labelled scans, "
+              "Adam; --no-end-to-end --untrained-seeds 1 saves about 5 min.",
               Config(preset="quick")),
     "paper": ("Thesis scale: 1000 / 400 labelled scans of 40 frames, Adagrad 0.01, batch 1; 5.5 "
               "on 800 / 200 Dataset 2 sequences.",

@@ -237,3 +237,22 @@ def test_dynamic_f1_golden():
     s = sem.dynamic_scores(prob, labels, mask)
     assert (int(s.tp), int(s.fp), int(s.fn)) == (3, 1, 1)
     assert float(s.f1) == pytest.approx(6 / 8)
+
+
+@pytest.mark.parametrize("head", [sem.multiclass_head(), sem.decoder_head(hidden_features=3)])
+def test_head_gradient_equals_the_scan_friendly_convolution(head, monkeypatch):
+    """apply_head uses JAX's own convolution gradients (faster outside the scan); they must be
+    the same sums as dtrack.conv.conv2d's custom VJP, to float rounding."""
+    from dtrack import conv
+    feats = jax.random.normal(_key(5), (2, T, *GRID, 6))
+    params = sem.init_head(_key(6), head, 6)
+
+    def grads():
+        return jax.grad(lambda p: jnp.sum(jnp.sin(sem.apply_head(p, head, feats))))(params)
+
+    shipped = grads()
+    monkeypatch.setattr(sem, "conv2d_reference", conv.conv2d)
+    custom = grads()
+    for a, b in zip(jax.tree_util.tree_leaves(shipped), jax.tree_util.tree_leaves(custom)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    assert any(float(jnp.abs(a).max()) > 1e-3 for a in jax.tree_util.tree_leaves(shipped))
