@@ -174,7 +174,7 @@ def main(cfg: Config) -> dict:
     tables["simulator"] = {"sequences_per_s": _simulator_rate(cfg)}
     print("simulator", tables["simulator"])
     out = pathlib.Path(cfg.out) / EXPERIMENT / cfg.preset
-    path = results.write_metrics(out, experiment=EXPERIMENT, preset=cfg.preset, seeds=[0, 1],
+    path = results.write_metrics(out, experiment=EXPERIMENT, preset=cfg.preset, seeds=[0, 1, 2, 3],
                                  runtime_s=time.perf_counter() - t0, tables=tables, config=cfg,
                                  extra={"device": str(jax.devices()[0]),
                                         "cpu_count": __import__("os").cpu_count()})
