@@ -20,6 +20,7 @@ Writes results/benchmark_tracking/<preset>/metrics.json.
 """
 from __future__ import annotations
 
+import contextlib
 import pathlib
 import time
 from dataclasses import dataclass
@@ -77,6 +78,17 @@ _VARIANTS = {  # name: (convolution used inside the cells, unroll)
 }
 
 
+@contextlib.contextmanager
+def _convolution(module, name: str, conv_fn):
+    """`module.<name>` (a convolution the module looks up at trace time) is `conv_fn` inside."""
+    shipped = getattr(module, name)
+    setattr(module, name, conv_fn)
+    try:
+        yield
+    finally:
+        setattr(module, name, shipped)
+
+
 def _batch(key, b, t, grid):
     sim_cfg = ms.MovingSensorConfig(dataset=2, seq_len=t, grid_size=grid[0])
     seq = ms.sample_batch(ms.dataset_keys(0, "train", b), sim_cfg, ms.MovingSensorParams())
@@ -89,13 +101,10 @@ def _train_step_times(cfg: Config, size: str, tcfg, params, batch) -> dict:
     for name, (conv_fn, unroll) in _VARIANTS.items():
         if name == "scan_lax_conv" and size not in cfg.scan_lax_sizes:
             continue
-        cell.conv2d = conv_fn  # the cells look the convolution up at trace time
-        try:
+        with _convolution(cell, "conv2d", conv_fn):
             grad = jax.jit(jax.value_and_grad(
                 lambda p, u=unroll: dt.sequence_loss(tcfg, p, batch, u)[0]))
             out[name] = tracking.timed(grad, params, repeats=cfg.repeats)
-        finally:
-            cell.conv2d = conv.conv2d
     return out
 
 
@@ -128,13 +137,10 @@ def _head_step_times(cfg: Config) -> dict:
 
     out = {}
     for name, conv_fn in (("lax_conv", conv.conv2d_reference), ("custom_conv", conv.conv2d)):
-        semantic.conv2d_reference = conv_fn  # apply_head looks it up at trace time
-        try:
+        with _convolution(semantic, "conv2d_reference", conv_fn):
             grad = jax.jit(jax.value_and_grad(loss))
             out[f"train_step_s/{name}"] = tracking.timed(grad, params, hidden, labels, mask,
                                                          repeats=cfg.repeats)
-        finally:
-            semantic.conv2d_reference = conv.conv2d_reference
     out["ratio_to_lax_conv/custom_conv"] = (out["train_step_s/custom_conv"]
                                             / out["train_step_s/lax_conv"])
     out.update({"batch_size": cfg.head_batch, "seq_len": cfg.seq_len, "grid": cfg.head_grid,

@@ -27,12 +27,12 @@ first 200 steps took 27 min on one core for 9 of them and 8 min on the other for
 converge no model, and the sigmoid RNNs (RNNS) have not yet learnt to copy the frames they are
 shown, so quick gives them `rnn_steps=1500` with `rnn_patience=6`: `converged`'s budget, on the
 same trajectory (see docs/design.md). A fresh quick run is therefore about an hour on 2 CPU cores
-(the RNNs' 1500 steps took 57 min on one core); `--rnn-steps 200` gives the 35-minute run of 200
-steps per model. `converged` is `quick`
-trained on, up to 1500 steps, until the validation loss has not improved for 6 evaluations
-(300 steps); it shares quick's data and trajectory, so it can start from quick's step-200
-checkpoints copied into `checkpoints/static_intersection/converged/` (and quick's RNNs can restore
-converged's).
+(the RNNs' 1500 steps took 57 min on one core); `--rnn-steps 200` with a new `--ckpt-root` gives
+the 35-minute run of 200 steps per model (a checkpoint past a budget is restored as it is).
+`converged` is `quick` trained on, up to 1500 steps, until the validation loss has not improved
+for 6 evaluations (300 steps); it shares quick's data and trajectory, so it can start from
+quick's step-200 checkpoints copied into `checkpoints/static_intersection/converged/` (and
+quick's RNNs can restore converged's).
 `long` is the same on the ideal junction (`--ideal-junction`: one size per class, no runners or
 slow cyclists, an ideal laser) with quick's patience of 3, the setting its committed results were
 trained on before the junction gained those; it can start from the step-200 checkpoints of
