@@ -6,7 +6,10 @@ be a static argument of `jax.jit`. `build(name, grid_shape=...)` returns one; `N
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
+
+from dtrack.grid import GridConfig
 
 
 @dataclass(frozen=True)
@@ -40,6 +43,10 @@ class TrackerConfig:
     decoder_kernel: kernel of the sigmoid decoder (7 in the thesis).
     ego_warp: warp the hidden state by the ego-motion before every update (GRU3_VO, chapter 5).
     cell_size: metres per cell, converts ego-motion translations to cells.
+    sensor_cell: `(c_i, c_j)`, the (fractional) grid cell that holds the sensor origin, about
+      which the warp rotates the state; None = the grid centre `((H - 1) / 2, (W - 1) / 2)`.
+      A static sensor off the centre (the junction laser) or a car's grid that looks further
+      ahead than behind sets it.
     input_channels: 2 = (visibility, occupancy).
     prior_occupancy: the decoder bias starts at logit(prior_occupancy), the fraction of visible
       cells that are occupied in typical scenes (~2% in the synthetic datasets), so that training
@@ -69,6 +76,7 @@ class TrackerConfig:
     decoder_kernel: int = 7
     ego_warp: bool = False
     cell_size: float = 0.2
+    sensor_cell: tuple[float, float] | None = None
     input_channels: int = 2
     prior_occupancy: float = 0.02
     layout_channels: int = 0
@@ -96,6 +104,18 @@ class TrackerConfig:
             raise ValueError(f"dynamic {self.dynamic!r} needs layout_channels >= 1 and GRU layers")
         if len(self.grid_shape) != 2 or min(self.grid_shape) < 1:
             raise ValueError(f"TrackerConfig.grid_shape must be (H, W) > 0, got {self.grid_shape}")
+        if not (math.isfinite(self.cell_size) and self.cell_size > 0):
+            raise ValueError(f"TrackerConfig.cell_size must be a positive number of metres, got "
+                             f"{self.cell_size}")
+        if self.sensor_cell is not None and (len(self.sensor_cell) != 2 or not all(
+                math.isfinite(v) for v in self.sensor_cell)):
+            raise ValueError(f"TrackerConfig.sensor_cell must be a finite (c_i, c_j) or None, got "
+                             f"{self.sensor_cell}")
+
+    @property
+    def grid(self) -> GridConfig:
+        """The metric grid of the filter: shape, cell size and sensor cell."""
+        return GridConfig(*self.grid_shape, cell_size=self.cell_size, origin=self.sensor_cell)
 
     @property
     def hidden_features(self) -> tuple[int, ...]:
@@ -163,7 +183,7 @@ CONTEXT_NAMES: tuple[str, ...] = tuple(_CONTEXT_ARCHS)
 
 
 def build(name: str, *, grid_shape: tuple[int, int] = (100, 100), cell_size: float = 0.2,
-          **overrides) -> TrackerConfig:
+          sensor_cell: tuple[float, float] | None = None, **overrides) -> TrackerConfig:
     """The named architecture for a grid, with optional field overrides (e.g. `layers=...`).
 
     Names are those of `NAMES` (chapters 4-5) and `CONTEXT_NAMES` (chapter 6). Raises ValueError
@@ -172,7 +192,9 @@ def build(name: str, *, grid_shape: tuple[int, int] = (100, 100), cell_size: flo
     archs = {**_ARCHS, **_CONTEXT_ARCHS}
     if name not in archs:
         raise ValueError(f"unknown tracker name {name!r}; known: {', '.join(archs)}")
-    fields = dict(archs[name], grid_shape=tuple(grid_shape), cell_size=float(cell_size))
+    fields = dict(archs[name], grid_shape=tuple(grid_shape), cell_size=float(cell_size),
+                  sensor_cell=None if sensor_cell is None else
+                  (float(sensor_cell[0]), float(sensor_cell[1])))
     fields.update(overrides)
     return TrackerConfig(name=name, **fields)
 

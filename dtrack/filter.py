@@ -129,7 +129,8 @@ def _warp_state(cfg: TrackerConfig, state: State, ego: jax.Array) -> State:
     stacked = jnp.concatenate(state, -1)
     lead = stacked.shape[:-3]
     flat = stacked.reshape((-1,) + stacked.shape[-3:])
-    warped = jax.vmap(lambda h, e: _warp(h, e, cell_size=cfg.cell_size))(
+    warped = jax.vmap(lambda h, e: _warp(h, e, cell_size=cfg.cell_size,
+                                         origin=cfg.sensor_cell))(
         flat, ego.reshape(-1, 3))
     warped = warped.reshape(lead + warped.shape[1:])
     splits = np.cumsum(cfg.hidden_features)[:-1].tolist()

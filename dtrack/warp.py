@@ -1,7 +1,9 @@
 """Ego-motion warp of the hidden state (thesis eq 5.2-5.3): bilinear resampling of every feature
 map of an `(H, W, C)` grid from the sensor frame at t-1 into the frame at t, zero outside the grid.
 
-Frames and the ego-motion convention are those of `docs/conventions.md`. `warp` carries a custom
+Frames and the ego-motion convention are those of `docs/conventions.md`; composing and inverting
+ego-motions is `dtrack.se2` (warping by `a` then `b` equals warping by `se2.compose(a, b)`, up to
+interpolation). `warp` carries a custom
 VJP built only from gathers: autodiff of a gather is a scatter-add, which is very slow on this
 project's CPU jaxlib, and the warp is backpropagated through every step of the filter scan.
 """
@@ -15,28 +17,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dtrack import se2
+
 Origin = tuple[float, float]
 
 
 def default_origin(shape: tuple[int, ...]) -> Origin:
     """The sensor-centred origin `((H - 1) / 2, (W - 1) / 2)` of a grid of `shape[:2]`."""
     return ((shape[0] - 1) / 2, (shape[1] - 1) / 2)
-
-
-def invert_ego(ego: jax.Array) -> jax.Array:
-    """Inverse SE(2) transform: the pose of frame t-1 in frame t, `(-R(th)^T t, -th)`. `(3,)`."""
-    dx, dy, th = ego[0], ego[1], ego[2]
-    c, s = jnp.cos(th), jnp.sin(th)
-    return jnp.stack([-(c * dx + s * dy), s * dx - c * dy, -th])
-
-
-def compose_ego(a: jax.Array, b: jax.Array) -> jax.Array:
-    """`T_{0,2} = T_{0,1} T_{1,2}` for `a = T_{0,1}`, `b = T_{1,2}`, each `(dx, dy, dth)`. `(3,)`.
-
-    Warping by `a` then by `b` equals warping by `compose_ego(a, b)` (up to interpolation).
-    """
-    c, s = jnp.cos(a[2]), jnp.sin(a[2])
-    return jnp.stack([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], a[2] + b[2]])
 
 
 def sample_coords(shape: tuple[int, ...], ego: jax.Array, cell_size: float = 1.0,
@@ -140,7 +128,7 @@ def _adjoint_h(g: jax.Array, ego: jax.Array, cell_size: float, origin: Origin | 
     g = jnp.asarray(g)
     H, W, C = g.shape
     origin = default_origin(g.shape) if origin is None else origin
-    src = sample_coords(g.shape, invert_ego(ego), cell_size, origin)  # (H, W, 2) in the new grid
+    src = sample_coords(g.shape, se2.inverse(ego), cell_size, origin)  # (H, W, 2) in the new grid
     start = jnp.floor(src - _REACH).astype(jnp.int32) + 1
     n_r = jnp.arange(H)[:, None]
     n_c = jnp.arange(W)[None, :]

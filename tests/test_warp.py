@@ -9,7 +9,8 @@ import pytest
 from jax.test_util import check_grads
 from scipy.ndimage import map_coordinates
 
-from dtrack.warp import (_warp_reference, bilinear_sample, compose_ego, invert_ego,
+from dtrack.se2 import compose as compose_ego, inverse as invert_ego
+from dtrack.warp import (_warp_reference, bilinear_sample,
                          sample_coords, warp)
 
 
