@@ -5,6 +5,8 @@ channel 1 occupancy, a blanked step all zeros; see `dtrack.filter`), and return 
 probabilities `(T, H, W)` in [0, 1] that drop into `dtrack.metrics.frame_scores`.
 
 `last_observed` keeps, per cell, the value it had when last seen (a prior where never seen).
+`last_observed_warped` is the same memory for a moving sensor, kept in the current frame by the
+odometry: what a learned tracker must beat to show it does more than integrate the ego-motion.
 
 `track` is a multi-stage pipeline in the spirit of the model-free baseline of thesis 4.2.3
 (Wang, Posner and Newman 2015, "Model-free detection and tracking of dynamic objects with 2D
@@ -62,10 +64,18 @@ import dataclasses
 import itertools
 from typing import NamedTuple, Sequence
 
+import functools
+
+import jax
+import jax.numpy as jnp
 import numpy as np
 from scipy import ndimage, optimize
 
-__all__ = ["TrackerParams", "TrackEstimate", "last_observed", "track", "param_grid", "tune"]
+from dtrack import se2
+from dtrack.warp import sample_coords
+
+__all__ = ["TrackerParams", "TrackEstimate", "last_observed", "last_observed_warped", "track",
+           "param_grid", "tune"]
 
 _EIGHT = np.ones((3, 3), bool)  # 8-connectivity, also the dilation element
 
@@ -171,6 +181,58 @@ def last_observed(obs, prior: float = 0.0) -> np.ndarray:
     last = np.maximum.accumulate(np.where(vis, steps, -1), axis=0)  # last frame seen, -1 never
     value = np.take_along_axis(occ, np.maximum(last, 0), axis=0).astype(np.float32)
     return np.where(last >= 0, value, np.float32(prior)).astype(np.float32)
+
+
+def last_observed_warped(obs, ego, *, cell_size: float = 1.0,
+                         sensor_cell: tuple[float, float] | None = None,
+                         prior: float = 0.0) -> np.ndarray:
+    """`last_observed` for a moving sensor: every cell of frame t shows the value of the same
+    world point in the latest frame s <= t that saw it, found by warping frame s once by the
+    motion composed from s to t (nearest neighbour, so one-cell walls stay whole; warping the
+    remembered grid again at every step would blur them below the 0.5 threshold).
+
+    Args:
+      obs: `(T, H, W, 2)` visibility and occupancy; blanked steps (all zeros) change nothing.
+      ego: `(T, 3)` motion of each step in the previous frame (`dtrack.filter` convention).
+      cell_size: metres per cell; sensor_cell: `(c_i, c_j)` of the sensor (None = centre).
+      prior: value of a cell not yet seen, in [0, 1].
+
+    Returns:
+      `(T, H, W)` float32 in {0, 1, prior}.
+    """
+    obs = _check_obs(obs)
+    ego = np.asarray(ego, np.float32)
+    if ego.shape != (obs.shape[0], 3) or not np.isfinite(ego).all():
+        raise ValueError(f"ego must be finite with shape ({obs.shape[0]}, 3) = (dx, dy, dtheta) "
+                         f"per step, got shape {ego.shape}")
+    if not 0.0 <= prior <= 1.0:
+        raise ValueError(f"prior must be in [0, 1], got {prior}")
+    vis, occ = _split(obs)
+    origin = None if sensor_cell is None else (float(sensor_cell[0]), float(sensor_cell[1]))
+    out = _warped_memory(jnp.asarray(vis), jnp.asarray(occ), jnp.asarray(ego),
+                         float(cell_size), origin, np.float32(prior))
+    return np.asarray(out)
+
+
+@functools.partial(jax.jit, static_argnums=(3, 4))
+def _warped_memory(vis, occ, ego, cell_size, origin, prior):
+    T, H, W = vis.shape
+    _, poses = jax.lax.scan(lambda p, e: (se2.compose(p, e),) * 2, jnp.zeros(3), ego)
+    frames = jnp.arange(T)
+
+    def at(t):  # frame t's view of every earlier frame s, nearest neighbour
+        rel = jax.vmap(lambda p: se2.relative(p, poses[t]))(poses)  # pose of t in each s
+        ij = jnp.round(jax.vmap(lambda e: sample_coords((H, W), e, cell_size, origin))(rel))
+        i, j = ij[..., 0].astype(jnp.int32), ij[..., 1].astype(jnp.int32)
+        inside = (i >= 0) & (i < H) & (j >= 0) & (j < W)
+        i, j = jnp.clip(i, 0, H - 1), jnp.clip(j, 0, W - 1)
+        seen = inside & vis[frames[:, None, None], i, j] & (frames <= t)[:, None, None]
+        last = jnp.max(jnp.where(seen, frames[:, None, None], -1), axis=0)  # (H, W)
+        s = jnp.maximum(last, 0)[None]
+        value = occ[s[0], jnp.take_along_axis(i, s, 0)[0], jnp.take_along_axis(j, s, 0)[0]]
+        return jnp.where(last >= 0, value.astype(jnp.float32), prior)
+
+    return jax.lax.map(at, frames)
 
 
 # ----------------------------------------------------------------------------- Kalman filter

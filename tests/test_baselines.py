@@ -230,3 +230,52 @@ def test_param_grid_is_the_product():
     assert len(grid) == 6
     assert {(p.gate, p.process_noise) for p in grid} == {(g, q) for g in (2.0, 4.0)
                                                           for q in (1.0, 2.0, 3.0)}
+
+
+def _random_obs(seed, T=6, H=9, W=11):
+    rng = np.random.default_rng(seed)
+    vis = (rng.random((T, H, W)) < 0.6).astype(np.float32)
+    occ = vis * (rng.random((T, H, W)) < 0.3)
+    return np.stack([vis, occ], -1)
+
+
+def test_last_observed_warped_without_motion_is_last_observed():
+    obs = _random_obs(0)
+    obs[4:] = 0
+    np.testing.assert_array_equal(bl.last_observed_warped(obs, np.zeros((6, 3)), prior=0.3),
+                                  bl.last_observed(obs, prior=0.3))
+
+
+def test_last_observed_warped_follows_whole_cell_motion():
+    """Moving 1 cell forward per step (dx = +1 m, 1 m cells), what was seen at row i of frame s
+    sits at row i + (t - s) of frame t: the memory equals last_observed of the rolled grids."""
+    obs = _random_obs(1)
+    obs[3:] = 0  # blanked after 3 frames: only memory remains
+    ego = np.zeros((6, 3))
+    ego[1:, 0] = 1.0
+    got = bl.last_observed_warped(obs, ego, prior=0.5)
+    for t in range(3, 6):
+        shifted = np.zeros_like(obs[:3])
+        for s in range(3):
+            shifted[s, t - s:] = obs[s, :obs.shape[1] - (t - s)]
+        np.testing.assert_array_equal(got[t], bl.last_observed(shifted, prior=0.5)[-1])
+
+
+def test_last_observed_warped_keeps_a_one_cell_wall_whole_under_sub_cell_motion():
+    T, H, W = 12, 21, 21
+    obs = np.zeros((T, H, W, 2), np.float32)
+    obs[0, :, :, 0] = 1.0
+    obs[0, :, 14, 1] = 1.0  # a wall one cell wide, 4 cells right of the sensor
+    ego = np.zeros((T, 3), np.float32)
+    ego[1:, 1] = 0.3  # 0.3 cells to the right per step, inputs blanked
+    got = bl.last_observed_warped(obs, ego)
+    assert set(np.unique(got)) <= {0.0, 1.0}
+    # after 10 steps of 0.3 m the wall is 3 cells nearer: column 11, still one cell wide
+    assert np.all(got[10, 2:-2, 11] == 1.0) and got[10, 2:-2].sum() == H - 4
+
+
+def test_last_observed_warped_checks_ego():
+    with pytest.raises(ValueError, match=r"ego must be finite with shape \(6, 3\)"):
+        bl.last_observed_warped(_random_obs(2), np.zeros((5, 3)))
+    with pytest.raises(ValueError, match="ego must be finite"):
+        bl.last_observed_warped(_random_obs(2), np.full((6, 3), np.nan))
