@@ -77,12 +77,14 @@ def _draw_input(ax, visibility: np.ndarray, occupancy: np.ndarray, shown: bool) 
 
 def plot_sequence(path: pathlib.Path, *, visibility: np.ndarray, occupancy: np.ndarray,
                   shown: np.ndarray, outcomes: dict[str, np.ndarray], ego: np.ndarray,
-                  title: str, every: int = 2) -> None:
+                  title: str, every: int = 2,
+                  sensor_cell: tuple[float, float] | None = None) -> None:
     """Rows: the input, then one row of TP/FP/FN maps per model; columns: time steps.
 
     visibility/occupancy: (T, H, W) of the sequence (the input row shows 'no input' where
     blanked); outcomes: model -> (T, H, W) codes of `dtrack.metrics.tp_fp_fn_image`;
-    ego: (T, 3) motion of each step, written above its column (cells, degrees).
+    ego: (T, 3) motion of each step, written above its column (metres, degrees).
+    sensor_cell: (row, col) of the sensor marker; None = the grid centre.
     """
     steps = list(range(0, len(shown), every))
     rows = 1 + len(outcomes)
@@ -100,7 +102,8 @@ def plot_sequence(path: pathlib.Path, *, visibility: np.ndarray, occupancy: np.n
                 axes[r, c].set_ylabel(name, fontsize=8)
         for r in range(rows):
             h, w = visibility[t].shape
-            axes[r, c].plot([(w - 1) / 2], [(h - 1) / 2], marker="^", color="orange", ms=4)
+            s_i, s_j = ((h - 1) / 2, (w - 1) / 2) if sensor_cell is None else sensor_cell
+            axes[r, c].plot([s_j], [s_i], marker="^", color="orange", ms=4)
             axes[r, c].set_xticks([])
             axes[r, c].set_yticks([])
     axes[0, 0].set_ylabel("input", fontsize=8)

@@ -283,12 +283,6 @@ def trained_tracker(cfg: Config, name: str) -> tuple[dt.TrackerConfig, dict, lis
 
 
 # ----------------------------------------------------------------------------- evaluation
-def observations(data: dict, shown: np.ndarray) -> np.ndarray:
-    """Tracker inputs `(N, T, H, W, 2)` float32, all zeros where the input is blanked."""
-    obs = np.stack([data["visibility"], data["occupancy"]], -1).astype(np.float32)
-    return obs * shown[None, :, None, None, None]
-
-
 def tune_model_free(cfg: Config, train_data: dict) -> tuple[baselines.TrackerParams, dict]:
     """Pick the model-free tracker's parameters by blanked-step F1 on `n_tune` TRAINING
     sequences; lengths scale with the cell size (defaults are for 0.2 m cells)."""
@@ -298,7 +292,7 @@ def tune_model_free(cfg: Config, train_data: dict) -> tuple[baselines.TrackerPar
     grid = baselines.param_grid(
         baselines.TrackerParams(process_noise=5.0 * scale),
         gate=[4.0 * scale, 8.0 * scale], cluster_radius=[0, 1], delete_misses=[3, 6])
-    best, scores = baselines.tune(observations(sub, cfg.shown_mask), sub["occupancy"],
+    best, scores = baselines.tune(tracking.observations(sub, cfg.shown_mask), sub["occupancy"],
                                   sub["visibility"], grid, frames=cfg.blanked_mask,
                                   return_scores=True)
     tried = [{**{k: getattr(c, k) for k in ("gate", "cluster_radius", "delete_misses")},
@@ -310,7 +304,7 @@ def tune_model_free(cfg: Config, train_data: dict) -> tuple[baselines.TrackerPar
 def run_baselines(cfg: Config, data: dict) -> tuple[dict, dict]:
     """Probabilities `(N, T, H, W)` of both baselines on the test split, and tuning info."""
     params, info = tune_model_free(cfg, data["train"])
-    obs = observations(data["test"], cfg.shown_mask)
+    obs = tracking.observations(data["test"], cfg.shown_mask)
     t0 = time.perf_counter()
     tracked = np.stack([baselines.track(o, params) for o in obs])
     info["test_s_per_sequence"] = (time.perf_counter() - t0) / len(obs)

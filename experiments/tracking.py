@@ -133,6 +133,13 @@ def batch_of(data: dict[str, np.ndarray], idx: np.ndarray, shown: np.ndarray,
     return batch
 
 
+def observations(data: dict, shown: np.ndarray) -> np.ndarray:
+    """Tracker inputs `(N, T, H, W, 2)` float32 of a dataset, all zeros where the input is
+    blanked (`shown (T,)` False), as the baselines take them."""
+    obs = np.stack([data["visibility"], data["occupancy"]], -1).astype(np.float32)
+    return obs * shown[None, :, None, None, None]
+
+
 def schedule(seq_len: int, shown: int, blanked: int) -> np.ndarray:
     """Repeating show/blank schedule (thesis: 10 shown / 10 blanked); True where shown."""
     period = np.arange(seq_len) % (shown + blanked)
