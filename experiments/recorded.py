@@ -40,7 +40,8 @@ class Config(tracking.TrainingFields):
     """Name of the preset; results go to <out>/recorded/<preset>/."""
     log: tuple[str, ...] = SHIPPED_LOGS
     """Recordings to use (repeatable): CARMEN .log(.gz), ROS 1 .bag, ROS 2 folder/.db3/.mcap or
-    a dtrack recording .npz. Each is named by its file (dtrack.recording.read)."""
+    a dtrack recording .npz. Each is named by its file (`dtrack.recording.default_name`:
+    intel-corrected.log.gz -> intel, my_run.bag -> my_run)."""
     scan_topic: str | None = None
     """ROS bags: the LaserScan or PointCloud2 topic (None: the only one there is)."""
     odom_topic: str | None = None
@@ -142,7 +143,7 @@ def tracker_config(cfg: Config, name: str) -> dt.TrackerConfig:
 def load_log(cfg: Config, path: str) -> recording.Recording:
     options = {k: v for k, v in (("scan_topic", cfg.scan_topic), ("odom_topic", cfg.odom_topic))
                if v is not None}
-    rec = recording.read(path, **options)
+    rec = recording.read(path, name=recording.default_name(path), **options)
     return rec if cfg.first is None else rec.slice(0, cfg.first)
 
 
