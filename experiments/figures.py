@@ -12,6 +12,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.colors import ListedColormap  # noqa: E402
 
+from dtrack import metrics  # noqa: E402
+
 # Codes of dtrack.metrics.tp_fp_fn_image: 0 TN, 1 TP, 2 FP, 3 FN, 4 not visible; the thesis's
 # colours (Fig 5.13): TP green, FP blue, FN red.
 OUTCOME_COLOURS = ["#ffffff", "#2ca02c", "#1f77b4", "#d62728", "#d9d9d9"]
@@ -113,6 +115,23 @@ def plot_sequence(path: pathlib.Path, *, visibility: np.ndarray, occupancy: np.n
     fig.tight_layout(rect=(0, 0.05, 1, 0.95))
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_example_sequences(out: pathlib.Path, test: dict, probs: dict[str, np.ndarray], name: str,
+                           shown: np.ndarray, n_examples: int, *, every: int = 2,
+                           sensor_cell: tuple[float, float] | None = None) -> None:
+    """`plot_sequence` of the first `n_examples` sequences of a test set (uint8 `visibility`,
+    `occupancy` (N, T, H, W) and `ego` (N, T, 3)) with every model's TP/FP/FN, to
+    `out/sequence_<name>_<k>.png`; `probs`: model -> (N, T, H, W) probabilities."""
+    for k in range(min(n_examples, len(test["ego"]))):
+        vis = test["visibility"][k].astype(np.float32)
+        occ = test["occupancy"][k].astype(np.float32)
+        outcomes = {m: np.asarray(metrics.tp_fp_fn_image(p[k], occ, vis))
+                    for m, p in probs.items()}
+        plot_sequence(out / f"sequence_{name}_{k}.png", visibility=vis, occupancy=occ,
+                      shown=shown, outcomes=outcomes, ego=test["ego"][k],
+                      title=f"{name}, test sequence {k}: input, then TP/FP/FN per model",
+                      every=every, sensor_cell=sensor_cell)
 
 
 def _outcomes_on_layout(codes: np.ndarray, layout: np.ndarray | None) -> np.ndarray:

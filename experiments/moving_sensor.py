@@ -145,7 +145,8 @@ def main(cfg: Config) -> dict:
                                {m: curves[f"{name}/{m}"] for m in cfg.models},
                                f"{name}: F1 on test sequences (mean \u00b11 std, "
                                f"{cfg.n_test} seq.)")
-        _plot_examples(cfg, data["test"], probs, name, out)
+        figures.plot_example_sequences(out, data["test"], probs, name, cfg.shown_mask,
+                                       cfg.n_examples)
     runtime = time.perf_counter() - t0
     seeds = [cfg.data_seed, *range(cfg.init_seed, cfg.init_seed + cfg.runs)]
     path = results.write_metrics(out, experiment=EXPERIMENT, preset=cfg.preset, seeds=seeds,
@@ -156,17 +157,6 @@ def main(cfg: Config) -> dict:
     print(json.dumps(tables, indent=1))
     print(f"metrics: {path}\nfigures: {sorted(str(p) for p in out.glob('*.png'))}")
     return json.loads(path.read_text())
-
-
-def _plot_examples(cfg: Config, test: dict, probs: dict, name: str, out: pathlib.Path) -> None:
-    for k in range(min(cfg.n_examples, len(test["ego"]))):
-        vis = test["visibility"][k].astype(np.float32)
-        occ = test["occupancy"][k].astype(np.float32)
-        outcomes = {m: np.asarray(metrics.tp_fp_fn_image(p[k], occ, vis))
-                    for m, p in probs.items()}
-        figures.plot_sequence(out / f"sequence_{name}_{k}.png", visibility=vis, occupancy=occ,
-                              shown=cfg.shown_mask, outcomes=outcomes, ego=test["ego"][k],
-                              title=f"{name}, test sequence {k}: input, then TP/FP/FN per model")
 
 
 if __name__ == "__main__":

@@ -237,7 +237,8 @@ def main(cfg: Config) -> dict:
                                {m: curves[f"{rec.name}/{m}"] for m in (*MODELS, *BASELINES)},
                                f"{rec.name}: F1 on {len(data['test']['ego'])} test sequences "
                                f"(mean \u00b11 std)")
-        _plot_examples(cfg, data["test"], probs, rec.name, out)
+        figures.plot_example_sequences(out, data["test"], probs, rec.name, cfg.shown_mask,
+                                       cfg.n_examples, every=1, sensor_cell=cfg.sensor_cell)
     runtime = time.perf_counter() - t0
     seeds = [cfg.data_seed, *range(cfg.init_seed, cfg.init_seed + cfg.runs)]
     path = results.write_metrics(out, experiment=EXPERIMENT, preset=cfg.preset, seeds=seeds,
@@ -261,18 +262,6 @@ def _save_bundle(cfg: Config, tcfg, params, rec, runs, path: pathlib.Path) -> No
                             "seq_len": cfg.seq_len, "shown": cfg.shown,
                             "steps_run": best["steps_run"], "best_step": best["best_step"],
                             "best_val_loss": best["best_val_loss"]})
-
-
-def _plot_examples(cfg: Config, test: dict, probs: dict, name: str, out: pathlib.Path) -> None:
-    for k in range(min(cfg.n_examples, len(test["ego"]))):
-        vis = test["visibility"][k].astype(np.float32)
-        occ = test["occupancy"][k].astype(np.float32)
-        outcomes = {m: np.asarray(metrics.tp_fp_fn_image(p[k], occ, vis))
-                    for m, p in probs.items()}
-        figures.plot_sequence(out / f"sequence_{name}_{k}.png", visibility=vis, occupancy=occ,
-                              shown=cfg.shown_mask, outcomes=outcomes, ego=test["ego"][k],
-                              title=f"{name}, test sequence {k}: input, then TP/FP/FN per model",
-                              every=1, sensor_cell=cfg.sensor_cell)
 
 
 if __name__ == "__main__":
