@@ -24,6 +24,7 @@ import pathlib
 import shutil
 import uuid
 import zipfile
+import zlib
 from typing import Any
 
 import jax
@@ -138,6 +139,14 @@ def _check_match(cfg: TrackerConfig, got: list[tuple[str, tuple, str]], where: s
                              f"model {cfg.name!r} needs {shape} {dtype}")
 
 
+def _check_finite(leaves: dict[str, np.ndarray], where: str) -> None:
+    """ValueError naming the first leaf holding NaN or inf: a tracker with them is broken."""
+    for p, a in leaves.items():
+        if np.issubdtype(a.dtype, np.floating) and not np.isfinite(a).all():
+            raise ValueError(f"{where}: leaf {p!r} holds {a.size - np.isfinite(a).sum()} NaN or "
+                             f"infinite values; a tracker with them predicts nothing")
+
+
 def _sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
@@ -250,6 +259,7 @@ def save(path, cfg: TrackerConfig, params, *, step_period: float,
         raise ValueError(f"{path} exists and is not a bundle folder; refusing to replace it")
     leaves = {p: np.asarray(leaf) for p, leaf in _leaves(params)}
     _check_match(cfg, [(p, a.shape, str(a.dtype)) for p, a in leaves.items()], "params")
+    _check_finite(leaves, "params")
     npz = _npz_bytes(leaves)
     prov = {**_plain(dict(provenance or {})), "package_version": _package_version()}
     doc = {
@@ -317,7 +327,8 @@ def _read_leaves(npz_path: pathlib.Path, file_sha: str, entries: list[dict]) -> 
     raw = npz_path.read_bytes()
     try:
         zf = zipfile.ZipFile(io.BytesIO(raw))
-    except zipfile.BadZipFile as e:
+    except (zipfile.BadZipFile, NotImplementedError, ValueError, OSError, EOFError) as e:
+        # NotImplementedError: zipfile's answer to a damaged version or flags field
         raise ValueError(f"{npz_path}: truncated or not an npz archive ({e})") from None
     members = {n[:-4] for n in zf.namelist() if n.endswith(".npy")}
     extra = sorted(members - {e["path"] for e in entries})
@@ -333,7 +344,7 @@ def _read_leaves(npz_path: pathlib.Path, file_sha: str, entries: list[dict]) -> 
         except zipfile.BadZipFile as err:  # zip's own CRC-32 caught the corruption first
             raise ValueError(f"{npz_path}: checksum mismatch in leaf {p!r}, the params are "
                              f"corrupt ({err})") from None
-        except (ValueError, OSError, EOFError) as err:
+        except (ValueError, OSError, EOFError, NotImplementedError, zlib.error) as err:
             raise ValueError(f"{npz_path}: leaf {p!r} is unreadable ({err})") from None
         if (tuple(a.shape), str(a.dtype)) != (e["shape"], e["dtype"]):
             raise ValueError(f"{npz_path}: leaf {p!r} is {a.shape} {a.dtype} but {_JSON} says "
@@ -342,6 +353,7 @@ def _read_leaves(npz_path: pathlib.Path, file_sha: str, entries: list[dict]) -> 
             raise ValueError(f"{npz_path}: checksum mismatch in leaf {p!r} (sha256 differs from "
                              f"{_JSON}), the params are corrupt")
         arrays[p] = a
+    _check_finite(arrays, str(npz_path))
     if _sha256(raw) != file_sha:
         raise ValueError(f"{npz_path}: sha256 of the file differs from {_JSON} although every "
                          f"leaf verifies; the archive was rewritten")

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass
 
 from dtrack.grid import GridConfig
@@ -96,14 +97,20 @@ class TrackerConfig:
                 raise ValueError(f"LayerSpec.kind must be 'gru' or 'rnn', got {spec.kind!r}")
             if spec.kernel % 2 == 0 or spec.kernel < 1:
                 raise ValueError(f"LayerSpec.kernel must be odd and >= 1, got {spec.kernel}")
+            for name in ("features", "dilation"):
+                value = getattr(spec, name)
+                if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+                    raise ValueError(f"LayerSpec.{name} must be an integer >= 1, got {value!r}")
         if self.dynamic not in ("none", "biases", "kernels"):
             raise ValueError(f"TrackerConfig.dynamic must be 'none', 'biases' or 'kernels', got "
                              f"{self.dynamic!r}")
         if self.dynamic != "none" and (self.layout_channels < 1
                                        or any(s.kind != "gru" for s in self.layers)):
             raise ValueError(f"dynamic {self.dynamic!r} needs layout_channels >= 1 and GRU layers")
-        if len(self.grid_shape) != 2 or min(self.grid_shape) < 1:
-            raise ValueError(f"TrackerConfig.grid_shape must be (H, W) > 0, got {self.grid_shape}")
+        if len(self.grid_shape) != 2 or min(self.grid_shape) < 1 or not all(
+                isinstance(n, numbers.Integral) and not isinstance(n, bool) for n in self.grid_shape):
+            raise ValueError(f"TrackerConfig.grid_shape must be (H, W) integers > 0, got "
+                             f"{self.grid_shape}")
         if not (math.isfinite(self.cell_size) and self.cell_size > 0):
             raise ValueError(f"TrackerConfig.cell_size must be a positive number of metres, got "
                              f"{self.cell_size}")

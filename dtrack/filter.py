@@ -31,6 +31,10 @@ Everything is a pure function of `(cfg, params, state, inputs)`; `cfg` is a hash
 """
 from __future__ import annotations
 
+import contextlib
+import functools
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -44,11 +48,13 @@ State = tuple  # per layer (..., H, W, C_l)
 
 __all__ = ["NAMES", "CONTEXT_NAMES", "TrackerConfig", "build", "init_params", "init_state", "step",
            "step_logits", "run", "run_logits", "run_hidden", "predict", "blank_inputs",
-           "sequence_loss", "count_params"]
+           "sequence_loss", "count_params", "debug_checks", "set_debug_checks"]
 
 
 def init_params(key: jax.Array, cfg: TrackerConfig) -> dict:
     """Freshly initialised parameters of the tracker `cfg` (a pytree of float32 arrays)."""
+    _check_cfg(cfg)
+    _check_key(key)
     return _cell.init_cell(key, cfg)
 
 
@@ -58,16 +64,105 @@ def count_params(params: dict) -> int:
 
 def init_state(cfg: TrackerConfig, batch_shape: tuple[int, ...] = ()) -> State:
     """The empty belief: zero hidden maps, one `(*batch_shape, H, W, C_l)` array per layer."""
+    _check_cfg(cfg)
+    if not isinstance(batch_shape, (tuple, list)) or not all(
+            isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= 0
+            for n in batch_shape):
+        raise TypeError(f"batch_shape must be a tuple of integers >= 0, got {batch_shape!r}")
     return tuple(jnp.zeros((*batch_shape, *cfg.grid_shape, c), jnp.float32)
                  for c in cfg.hidden_features)
 
 
 # ----------------------------------------------------------------------------- validation
+# The public functions check their inputs on the host: shapes, dtypes, params against the
+# config's tree, and the values of concrete arrays after the float32 cast the filter applies.
+# Inside a caller's jax.jit the values are tracers; `debug_checks` checks those (and the outputs)
+# with host callbacks, at the cost of a device-to-host copy per call (docs/reliability.md).
+_DEBUG = [os.environ.get("DTRACK_DEBUG_CHECKS", "0") not in ("", "0")]
+
+
+def set_debug_checks(enabled: bool) -> None:
+    """Turn the debug checks on or off (also `DTRACK_DEBUG_CHECKS=1`): NaN/inf and range checks
+    of traced inputs, and NaN/inf checks of every output, raised as errors even under jax.jit.
+    Read when a function is traced: jit your own functions after turning it on."""
+    _DEBUG[0] = bool(enabled)
+
+
+@contextlib.contextmanager
+def debug_checks(enabled: bool = True):
+    """`with dt.debug_checks(): ...` runs the block with `set_debug_checks(enabled)`."""
+    before = _DEBUG[0]
+    set_debug_checks(enabled)
+    try:
+        yield
+    finally:
+        set_debug_checks(before)
+
+
 def _concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
+def _check_cfg(cfg) -> None:
+    if not isinstance(cfg, TrackerConfig):
+        raise TypeError(f"cfg must be a TrackerConfig (from dtrack.filter.build(name, ...)), "
+                        f"got {type(cfg).__name__}")
+
+
+def _check_key(key) -> None:
+    dtype = getattr(key, "dtype", None)
+    typed = dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key)
+    raw = dtype == np.uint32 and tuple(np.shape(key)) == (2,)
+    if not (typed or raw) or (typed and np.shape(key) != ()):
+        raise TypeError(f"key must be one PRNG key (jax.random.key(seed)), got "
+                        f"{type(key).__name__} {getattr(key, 'shape', '')}")
+
+
+def _check_dtype(x, name: str) -> None:
+    dtype = x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype
+    if not (np.issubdtype(dtype, np.bool_) or np.issubdtype(dtype, np.integer)
+            or np.issubdtype(dtype, np.floating)):
+        raise TypeError(f"{name} must hold real numbers (bool, int or float), got dtype {dtype}")
+
+
+def _host_f32(x) -> np.ndarray:
+    """The values the filter computes with: `x` cast to float32 on the host (1e39 -> inf)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        return np.asarray(x, np.float32)
+
+
+def _check_values(x, name: str, checks) -> None:
+    """`checks(host_float32, name)` now for a concrete `x`, in a host callback under
+    debug_checks for a traced one (the error then surfaces when the computation runs)."""
+    if _concrete(x):
+        checks(_host_f32(x), name)
+    elif _DEBUG[0]:
+        jax.debug.callback(functools.partial(checks, name=name),
+                           jnp.asarray(x).astype(jnp.float32))
+
+
+def _finite(x: np.ndarray, name: str, what: str = "values") -> None:
+    bad = x.size - int(np.count_nonzero(np.isfinite(x)))
+    if bad:
+        raise ValueError(f"{name} contains NaN or infinite {what}: {bad} of them after the "
+                         f"cast to float32, the filter's dtype")
+
+
+def _obs_values(x: np.ndarray, name: str) -> None:
+    _finite(x, name)
+    if x.size and (x.min() < 0 or x.max() > 1):
+        raise ValueError(f"{name} has values outside [0, 1] (min {x.min():g}, max {x.max():g}); "
+                         f"visibility and occupancy are grids in [0, 1]")
+    if x.shape[-1] == 2:
+        bad = int(np.count_nonzero((x[..., 1] > 0) & (x[..., 0] == 0)))
+        if bad:
+            raise ValueError(f"{name} has occupancy on {bad} invisible cells (channel 1 > 0 "
+                             f"where channel 0 is 0); occupancy is observed on visible cells "
+                             f"only")
+
+
 def _check_obs(cfg: TrackerConfig, obs, name: str = "obs", time_axis: bool = False) -> None:
+    _check_cfg(cfg)
     obs_shape = tuple(np.shape(obs))
     want = (*cfg.grid_shape, cfg.input_channels)
     min_rank = 4 if time_axis else 3
@@ -75,9 +170,59 @@ def _check_obs(cfg: TrackerConfig, obs, name: str = "obs", time_axis: bool = Fal
         lead = "(..., T, " if time_axis else "(..., "
         raise ValueError(f"{name} must have shape {lead}{want[0]}, {want[1]}, {want[2]}) for "
                          f"model {cfg.name!r} (visibility, occupancy last), got {obs_shape}")
-    if _concrete(obs) and not np.isfinite(np.asarray(obs)).all():
-        raise ValueError(f"{name} contains NaN or infinite values; observations must be finite "
-                         f"grids in [0, 1]")
+    _check_dtype(obs, name)
+    _check_values(obs, name, _obs_values)
+
+
+@functools.lru_cache(maxsize=32)
+def _param_shapes(cfg: TrackerConfig) -> dict[str, tuple[int, ...]]:
+    ref = jax.eval_shape(lambda: init_params(jax.random.key(0), cfg))
+    return {jax.tree_util.keystr(p): tuple(x.shape)
+            for p, x in jax.tree_util.tree_flatten_with_path(ref)[0]}
+
+
+def _check_params(cfg: TrackerConfig, params) -> None:
+    """params: the tree and shapes `init_params(key, cfg)` gives, floating point."""
+    want = _param_shapes(cfg)
+    got = {jax.tree_util.keystr(p): x
+           for p, x in jax.tree_util.tree_flatten_with_path(params)[0]}
+    hint = f"they are not the params of model {cfg.name!r} (init_params(key, cfg) gives them)"
+    for path, shape in want.items():
+        if path not in got:
+            raise ValueError(f"params has no leaf params{path} (shape {shape}): {hint}")
+        if tuple(np.shape(got[path])) != shape:
+            raise ValueError(f"params{path} has shape {tuple(np.shape(got[path]))}, model "
+                             f"{cfg.name!r} needs {shape}: {hint}")
+        dtype = got[path].dtype if hasattr(got[path], "dtype") else np.asarray(got[path]).dtype
+        if not np.issubdtype(dtype, np.floating):
+            raise TypeError(f"params{path} must be floating point, got dtype {dtype}")
+    extra = sorted(set(got) - set(want))
+    if extra:
+        raise ValueError(f"params has leaves model {cfg.name!r} does not use: "
+                         f"{', '.join('params' + e for e in extra[:3])}; {hint}")
+    if _DEBUG[0]:
+        for path, leaf in got.items():
+            _check_values(leaf, f"params{path}", _finite)
+
+
+def _check_outputs(where: str, outputs) -> None:
+    """Under debug_checks: FloatingPointError (a JaxRuntimeError carrying it under jit) when
+    the filter produced NaN or inf from checked inputs (extreme params, say)."""
+    if not _DEBUG[0]:
+        return
+    for leaf in jax.tree.leaves(outputs):
+        _check_values(leaf, where, _non_finite_output)
+
+
+def _non_finite_output(x: np.ndarray, name: str) -> None:
+    if not np.isfinite(x).all():
+        raise FloatingPointError(f"{name} produced {x.size - np.isfinite(x).sum()} NaN or "
+                                 f"infinite values from finite inputs (debug check); check the "
+                                 f"params")
+
+
+def _ego_values(x: np.ndarray, name: str) -> None:
+    _finite(x, name, "values (dx [m], dy [m], dtheta [rad])")
 
 
 def _check_ego(cfg: TrackerConfig, ego, lead: tuple[int, ...], name: str = "ego") -> None:
@@ -89,8 +234,8 @@ def _check_ego(cfg: TrackerConfig, ego, lead: tuple[int, ...], name: str = "ego"
     if tuple(np.shape(ego)) != lead + (3,):
         raise ValueError(f"{name} must have shape {lead + (3,)} = (dx [m], dy [m], dtheta [rad]) "
                          f"matching the observations, got {tuple(np.shape(ego))}")
-    if _concrete(ego) and not np.isfinite(np.asarray(ego)).all():
-        raise ValueError(f"{name} contains NaN or infinite values: {np.asarray(ego)}")
+    _check_dtype(ego, name)
+    _check_values(ego, name, _ego_values)
 
 
 def _check_layout(cfg: TrackerConfig, layout, lead: tuple[int, ...]) -> None:
@@ -109,6 +254,8 @@ def _check_layout(cfg: TrackerConfig, layout, lead: tuple[int, ...]) -> None:
         raise ValueError(f"layout must have shape (..., {want[0]}, {want[1]}, {want[2]}) "
                          f"broadcastable to the observations' batch {lead}, got "
                          f"{tuple(np.shape(layout))}")
+    _check_dtype(layout, "layout")
+    _check_values(layout, "layout", _finite)
 
 
 def _layout(cfg: TrackerConfig, layout):
@@ -116,11 +263,18 @@ def _layout(cfg: TrackerConfig, layout):
 
 
 def _check_state(cfg: TrackerConfig, state, lead: tuple[int, ...]) -> None:
-    shapes = tuple(tuple(np.shape(h)) for h in state)
     want = tuple(lead + (*cfg.grid_shape, c) for c in cfg.hidden_features)
+    if not isinstance(state, (tuple, list)):
+        raise TypeError(f"state must be a tuple of per-layer arrays of shapes {want} (from "
+                        f"init_state(cfg, batch_shape)), got {type(state).__name__}")
+    shapes = tuple(tuple(np.shape(h)) for h in state)
     if shapes != want:
         raise ValueError(f"state must be per-layer arrays of shapes {want} for model {cfg.name!r}"
                          f", got {shapes}; create it with init_state(cfg, batch_shape)")
+    for i, h in enumerate(state):
+        _check_dtype(h, f"state[{i}]")
+        if _DEBUG[0]:
+            _check_values(h, f"state[{i}]", _finite)
 
 
 # ----------------------------------------------------------------------------- core maths
@@ -189,9 +343,12 @@ def step_logits(cfg: TrackerConfig, params: dict, state: State, obs, ego=None, l
     _check_state(cfg, state, lead)
     _check_ego(cfg, ego, lead)
     _check_layout(cfg, layout, lead)
+    _check_params(cfg, params)
     ego = None if not cfg.ego_warp else jnp.asarray(ego, jnp.float32)
-    return _step_jit(cfg, params, tuple(state), jnp.asarray(obs, jnp.float32), ego,
-                     _layout(cfg, layout))
+    out = _step_jit(cfg, params, tuple(state), jnp.asarray(obs, jnp.float32), ego,
+                    _layout(cfg, layout))
+    _check_outputs("step", out)
+    return out
 
 
 def step(cfg: TrackerConfig, params: dict, state: State, obs, ego=None, layout=None):
@@ -228,7 +385,10 @@ def run_logits(cfg: TrackerConfig, params: dict, obs, ego=None, state: State | N
     """Filter a whole sequence: obs `(..., T, H, W, 2)`, ego `(..., T, 3)`, layout
     `(..., H, W, C_layout)` -> `(logits (..., T, H, W), final_state)`."""
     state, obs, ego, layout = _sequence_args(cfg, obs, ego, state, layout)
-    return _run_jit(cfg, params, state, obs, ego, 1, layout)
+    _check_params(cfg, params)
+    out = _run_jit(cfg, params, state, obs, ego, 1, layout)
+    _check_outputs("run", out)
+    return out
 
 
 def run(cfg: TrackerConfig, params: dict, obs, ego=None, state: State | None = None,
@@ -246,7 +406,10 @@ def run_hidden(cfg: TrackerConfig, params: dict, obs, ego=None, state: State | N
     `hidden[..., t, :, :, :]` is the updated state h_t (all layers concatenated in layer order,
     48 maps for 3 x 16) from which `logits[..., t, :, :]` is decoded."""
     state, obs, ego, layout = _sequence_args(cfg, obs, ego, state, layout)
-    return _run_jit(cfg, params, state, obs, ego, 1, layout, True)
+    _check_params(cfg, params)
+    out = _run_jit(cfg, params, state, obs, ego, 1, layout, True)
+    _check_outputs("run_hidden", out)
+    return out
 
 
 def predict(cfg: TrackerConfig, params: dict, state: State, n_steps: int, ego=None,
@@ -256,9 +419,11 @@ def predict(cfg: TrackerConfig, params: dict, state: State, n_steps: int, ego=No
     ego: `(..., n_steps, 3)` expected motion of the sensor for each future step (e.g. from the
       planner); required for `ego_warp` models. Returns probabilities `(..., n_steps, H, W)`.
     """
-    if int(n_steps) < 1:
-        raise ValueError(f"n_steps must be >= 1, got {n_steps}")
-    lead = tuple(np.shape(state[0]))[:-3]
+    _check_cfg(cfg)
+    if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
+        raise ValueError(f"n_steps must be >= 1 (an integer), got {n_steps!r}")
+    lead = tuple(np.shape(state[0]))[:-3] if isinstance(state, (tuple, list)) and state else ()
+    _check_state(cfg, state, lead)
     obs = jnp.zeros((*lead, int(n_steps), *cfg.grid_shape, cfg.input_channels), jnp.float32)
     probs, _ = run(cfg, params, obs, ego, state, layout)
     return probs

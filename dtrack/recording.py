@@ -270,7 +270,8 @@ class Recording:
             raise FileNotFoundError(f"no such recording file: {str(path)!r}")
         try:
             obj = np.load(path, allow_pickle=False)
-        except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
+        except (zipfile.BadZipFile, OSError, ValueError, EOFError, NotImplementedError) as e:
+            # NotImplementedError: zipfile's answer to a damaged version or flags field
             raise RecordingError(f"{path}: not a dtrack recording (.npz) file, or truncated or "
                                  f"corrupt: {e}") from e
         if not isinstance(obj, np.lib.npyio.NpzFile):
@@ -296,7 +297,8 @@ class Recording:
                 a = {k: obj[k] for k in keys}  # reads (and CRC-checks) every member
         except RecordingError:
             raise
-        except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError, zlib.error) as e:
+        except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError, zlib.error,
+                NotImplementedError) as e:
             raise RecordingError(f"{path}: truncated or corrupt recording file: "
                                  f"{type(e).__name__}: {e}") from e
         try:

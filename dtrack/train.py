@@ -6,27 +6,29 @@ ends with params bit-identical to an uninterrupted one, because the batch and th
 step are functions of `(seed, step)` alone.
 
 Steps are counted from 1: "step k" is the k-th optimiser update, after which `state.step == k`;
-history entries, checkpoints and error messages all use this count.
+history entries, checkpoints and error messages all use this count. Checkpoints are verified on
+restore and tied to the run (see `dtrack.checkpoints` and docs/reliability.md).
 """
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import functools
+import json
 import math
 import numbers
 import pathlib
 import time
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import orbax.checkpoint as ocp
 from flax import struct
 from tqdm.auto import tqdm
+
+from dtrack.checkpoints import CheckpointError, Checkpoints, CheckpointWarning  # noqa: F401
 
 PyTree = Any
 LossFn = Callable[[PyTree, PyTree, jax.Array], tuple[jax.Array, dict[str, jax.Array]]]
@@ -37,6 +39,11 @@ _RESERVED_METRICS = ("loss", "grad_norm")
 # Config fields that decide the trajectory: a checkpoint only resumes a run that agrees on them.
 _TRAJECTORY_FIELDS = ("batch_size", "optimizer", "learning_rate", "grad_clip", "seed",
                       "eval_every", "log_every")
+
+
+def _require_ratio(name, value):
+    if value is not None and not (isinstance(value, numbers.Real) and 1 < value < math.inf):
+        raise ValueError(f"TrainConfig.{name} must be a finite number > 1 or None, got {value!r}")
 
 
 def _require_int(name, value, minimum, allow_none=False):
@@ -73,6 +80,12 @@ class TrainConfig:
     """Seed of the epoch shuffles and of the per-step PRNG keys given to `loss_fn`."""
     max_to_keep: int = 2
     """Checkpoints kept on disk."""
+    max_loss_ratio: float | None = 1e3
+    """Divergence guard: stop when a log window's mean loss exceeds this multiple of the first
+    step's loss (checked when that loss is > 0); None disables it."""
+    max_grad_ratio: float | None = 1e6
+    """Divergence guard: stop when a log window's mean gradient norm exceeds this multiple of the
+    first step's; None disables it."""
 
     def __post_init__(self):
         _require_int("steps", self.steps, 1)
@@ -94,6 +107,8 @@ class TrainConfig:
         ):
             raise ValueError(f"TrainConfig.grad_clip must be a finite number > 0 or None, "
                              f"got {self.grad_clip!r}")
+        _require_ratio("max_loss_ratio", self.max_loss_ratio)
+        _require_ratio("max_grad_ratio", self.max_grad_ratio)
 
 
 @struct.dataclass
@@ -140,6 +155,8 @@ class FitResult:
     """Seconds spent in this call."""
     traces: dict[str, int]
     """Times `train_step` and `eval_step` were traced (compiled) in this call."""
+    damaged_checkpoints: tuple[str, ...] = ()
+    """`'<step>: <reason>'` of damaged checkpoint steps set aside before resuming (also warned)."""
 
 
 class CountingJit:
@@ -297,60 +314,11 @@ def _raise_if_bad(state: TrainState, cfg: TrainConfig, last_ckpt: int | None) ->
         )
 
 
-class _Checkpoints:
-    """Orbax `CheckpointManager` holding the state (arrays) and a JSON record (history, config)."""
-
-    def __init__(self, directory, cfg: TrainConfig):
-        options = ocp.CheckpointManagerOptions(
-            create=True,
-            preservation_policy=ocp.checkpoint_managers.LatestN(n=cfg.max_to_keep),
-        )
-        self.manager = ocp.CheckpointManager(pathlib.Path(directory).resolve(), options=options)
-        self.last_saved = self.manager.latest_step()
-
-    def restore(self, abstract_state: TrainState, run_id: dict) -> tuple[TrainState, dict] | None:
-        """Latest (state, record), after checking the record against `run_id`; None if empty."""
-        step = self.manager.latest_step()
-        if step is None:
-            return None
-        record = self.manager.restore(step, args=ocp.args.Composite(
-            record=ocp.args.JsonRestore())).record
-        _check_record(record.get("run", {}), run_id, self.manager.directory)
-        try:
-            state = self.manager.restore(step, args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(abstract_state))).state
-        except (ValueError, KeyError, TypeError) as err:
-            raise ValueError(
-                f"checkpoint step {step} in {self.manager.directory} does not match this run's "
-                f"initial state (other model, optimizer or loss aux?); use a fresh ckpt_dir"
-            ) from err
-        return state, record
-
-    def save(self, step: int, state: TrainState, record: dict) -> None:
-        if step == self.last_saved:
-            return
-        # Deep copy: the JSON is written in the background while the host history grows.
-        self.manager.save(step, args=ocp.args.Composite(
-            state=ocp.args.StandardSave(state), record=ocp.args.JsonSave(copy.deepcopy(record))))
-        self.last_saved = step
-
-    def close(self) -> None:
-        self.manager.wait_until_finished()
-        self.manager.close()
-
-
-def _check_record(record: dict, expected: dict, directory) -> None:
-    mismatched = {k: (record.get(k), v) for k, v in expected.items() if record.get(k) != v}
-    if mismatched:
-        detail = ", ".join(f"{k}: checkpoint {old!r} vs now {new!r}"
-                           for k, (old, new) in mismatched.items())
-        raise ValueError(f"checkpoint in {directory} comes from a different run ({detail}); "
-                         f"resume with the same settings or use a fresh ckpt_dir")
-
-
 def _validate_fit_args(n_train, n_val, cfg, val_batch_size):
     if not isinstance(cfg, TrainConfig):
         raise TypeError(f"cfg must be a TrainConfig, got {type(cfg).__name__}")
+    if isinstance(n_train, bool) or isinstance(n_val, bool):
+        raise ValueError(f"n_train and n_val must be integers, got {n_train!r}, {n_val!r}")
     if not isinstance(n_train, numbers.Integral) or n_train < cfg.batch_size:
         raise ValueError(f"n_train must be an integer >= batch_size ({cfg.batch_size}), "
                          f"got {n_train!r}")
@@ -373,6 +341,36 @@ def _log_names(loss_fn, params, batch) -> tuple[str, ...]:
     return _scalar_names({**aux, "loss": loss, "grad_norm": loss})
 
 
+def _check_init_params(params) -> None:
+    """init_params: a non-empty pytree of finite floating-point arrays."""
+    leaves = jax.tree_util.tree_flatten_with_path(params)[0]
+    if not leaves:
+        raise ValueError("init_params has no array leaves")
+    for path, leaf in leaves:
+        name = f"init_params{jax.tree_util.keystr(path)}"
+        dtype = getattr(leaf, "dtype", None) or np.asarray(leaf).dtype
+        if not jnp.issubdtype(dtype, jnp.floating):
+            raise ValueError(f"{name} must be a floating-point array, got dtype {dtype}")
+        if not np.isfinite(np.asarray(jax.device_get(leaf))).all():
+            raise ValueError(f"{name} contains NaN or infinite values")
+
+
+def _fingerprint(fingerprint) -> dict:
+    """The caller's run fingerprint as plain JSON (tuples become lists, as in the record)."""
+    if fingerprint is None:
+        return {}
+    if not isinstance(fingerprint, Mapping) or not all(isinstance(k, str) for k in fingerprint):
+        raise TypeError(f"fingerprint must be a mapping of str to JSON values, got "
+                        f"{type(fingerprint).__name__}")
+    for k, v in fingerprint.items():
+        try:
+            json.dumps(v, allow_nan=False)
+        except (TypeError, ValueError) as err:
+            raise TypeError(f"fingerprint[{k!r}] must be a finite JSON value (number, string, "
+                            f"list, dict): {err}") from None
+    return json.loads(json.dumps(dict(fingerprint), sort_keys=True))
+
+
 def fit(
     init_params: PyTree,
     loss_fn: LossFn,
@@ -384,6 +382,7 @@ def fit(
     ckpt_dir: str | pathlib.Path | None = None,
     progress: bool = True,
     val_batch_size: int | None = None,
+    fingerprint: Mapping[str, Any] | None = None,
 ) -> FitResult:
     """Train `init_params` on `loss_fn`, resuming from `ckpt_dir` if it holds a checkpoint.
 
@@ -400,51 +399,77 @@ def fit(
       ckpt_dir: checkpoint directory; None trains without checkpoints.
       progress: show a tqdm bar (window-mean loss, last validation loss, ETA).
       val_batch_size: examples per validation batch, `cfg.batch_size` by default.
+      fingerprint: what identifies the run beyond `cfg` and the sizes, which `fit` cannot see
+        (data seed and identity, schedule, model config): JSON values by name, stored with the
+        checkpoints; resuming under another fingerprint is a ValueError naming the field.
 
     Raises:
       FloatingPointError: a training loss or gradient, or a validation loss, is non-finite; the
         message names the first bad step. Checked at every log, validation and checkpoint step and
-        at the end; nothing after the bad step is checkpointed.
-      ValueError: invalid arguments, or a checkpoint from a run with other settings.
+        at the end; nothing after the bad step is checkpointed. Also raised, with the window, when
+        a log window's mean loss or gradient norm exceeds `cfg.max_loss_ratio` /
+        `cfg.max_grad_ratio` times the first step's (divergence that stays finite).
+      ValueError: invalid arguments; a checkpoint from a run with other settings, fingerprint or
+        model, or past `cfg.steps`; `CheckpointError` (a ValueError) when every checkpoint step
+        is damaged. A damaged newest step is set aside with a `CheckpointWarning` and the newest
+        good one restored.
     """
     start_time = time.perf_counter()
     _validate_fit_args(n_train, n_val, cfg, val_batch_size)
+    if not (callable(loss_fn) and callable(make_batch)):
+        raise TypeError("loss_fn and make_batch must be callables")
+    _check_init_params(init_params)
     val_batch_size = val_batch_size or cfg.batch_size
     tx = make_optimizer(cfg)
     first_batch = make_batch("train", batch_indices(cfg.seed, 1, n_train, cfg.batch_size))
     log_names = _log_names(loss_fn, init_params, first_batch)
     make_init = functools.partial(init_state, tx=tx, seed=cfg.seed, log_names=log_names)
     run_id = {k: _json_number(getattr(cfg, k)) for k in _TRAJECTORY_FIELDS}
-    run_id.update(n_train=int(n_train), n_val=int(n_val), val_batch_size=int(val_batch_size))
+    run_id.update(n_train=int(n_train), n_val=int(n_val), val_batch_size=int(val_batch_size),
+                  fingerprint=_fingerprint(fingerprint))
     history = {"train_step": [], **{f"train/{name}": [] for name in log_names},
                "val_step": [], "val/loss": []}
-    ckpts = _Checkpoints(ckpt_dir, cfg) if ckpt_dir is not None else None
+    ckpts = Checkpoints(ckpt_dir, cfg.max_to_keep) if ckpt_dir is not None else None
+    guard, damaged = None, ()
     try:
         abstract = jax.eval_shape(make_init, init_params)
-        restored = ckpts.restore(abstract, run_id) if ckpts else None
+        restored = ckpts.restore(abstract, run_id, cfg.steps) if ckpts else None
         if restored is None:
             state, resumed_from = make_init(init_params), 0
         else:
-            state, record = restored
-            history, resumed_from = record["history"], int(state.step)
-            first_batch = None
+            state, history, resumed_from = restored.state, restored.record["history"], restored.step
+            guard, damaged, first_batch = _guard_of(restored.record), restored.damaged, None
         loop = _Loop(cfg, loss_fn, tx, make_batch, n_train, n_val, val_batch_size, ckpts,
-                     history, run_id, progress)
+                     history, run_id, progress, guard)
         state, stopped_early = loop.run(state, first_batch)
     finally:
         if ckpts:
             ckpts.close()
-    return _result(state, history, n_val, stopped_early, resumed_from, start_time, loop.traces)
+    result = _result(state, history, n_val, stopped_early, resumed_from, start_time, loop.traces)
+    return dataclasses.replace(result, damaged_checkpoints=damaged)
+
+
+def _guard_of(record: dict) -> dict | None:
+    """The divergence guard's reference of a restored run: its first step's loss and gradient
+    norm, or (records written before the guard) its first logged window."""
+    if isinstance(record.get("guard"), dict):
+        return record["guard"]
+    history = record["history"]
+    if history.get("train/loss") and history.get("train/grad_norm"):
+        return {"step": int(history["train_step"][0]), "loss": history["train/loss"][0],
+                "grad_norm": history["train/grad_norm"][0]}
+    return None
 
 
 class _Loop:
     """The step loop of `fit`: train, log, validate, checkpoint, with host syncs only there."""
 
     def __init__(self, cfg, loss_fn, tx, make_batch, n_train, n_val, val_batch_size, ckpts,
-                 history, run_id, progress):
+                 history, run_id, progress, guard):
         self.cfg, self.make_batch, self.n_train, self.n_val = cfg, make_batch, n_train, n_val
         self.val_batch_size, self.ckpts, self.history = val_batch_size, ckpts, history
         self.run_id, self.progress = run_id, progress
+        self.guard, self.first_metrics = guard, None  # the guard's reference, once it is read
         self.train_step = make_train_step(loss_fn, tx, cfg.log_every)
         self.eval_step = CountingJit(functools.partial(_loss_only, loss_fn))
         self.record_eval = jax.jit(_record_eval, donate_argnums=0)
@@ -467,7 +492,9 @@ class _Loop:
                 if batch is None:
                     batch = self.make_batch(
                         "train", batch_indices(cfg.seed, step + 1, self.n_train, cfg.batch_size))
-                state, _ = self.train_step(state, batch)
+                state, metrics = self.train_step(state, batch)
+                if self.guard is None and self.first_metrics is None:
+                    self.first_metrics = (step + 1, metrics["loss"], metrics["grad_norm"])
                 batch, step = None, step + 1
                 bar.update()
                 state, stopped = self._sync_point(state, step, bar)
@@ -486,8 +513,10 @@ class _Loop:
         if not (log or val or ckpt or step == cfg.steps):
             return state, False
         _raise_if_bad(state, cfg, self.last_ckpt)
+        self._read_guard()
         if log:
             self._log(state, step)
+            self._check_divergence(step)
         stopped = False
         if val:
             state, stopped = self._validate(state, step)
@@ -518,6 +547,34 @@ class _Loop:
         self.postfix["val"] = f"{val:.4g}"
         return state, self._patience_exhausted(since)
 
+    def _read_guard(self):
+        """The first step's loss and gradient norm (device scalars kept since that step)."""
+        if self.guard is None and self.first_metrics is not None:
+            step, loss, grad_norm = self.first_metrics
+            loss, grad_norm = (float(x) for x in jax.device_get((loss, grad_norm)))
+            self.guard = {"step": int(step), "loss": loss, "grad_norm": grad_norm}
+
+    def _check_divergence(self, step):
+        """FloatingPointError when this log window's mean loss or gradient norm has grown past
+        its bound relative to the first step: divergence that stays finite."""
+        cfg, ref = self.cfg, self.guard
+        if ref is None:
+            return
+        for name, ratio, field in (("loss", cfg.max_loss_ratio, "max_loss_ratio"),
+                                   ("gradient norm", cfg.max_grad_ratio, "max_grad_ratio")):
+            key = "loss" if name == "loss" else "grad_norm"
+            value, first = self.history[f"train/{key}"][-1], ref[key]
+            if ratio is None or not first > 0 or not value > ratio * first:
+                continue
+            start = step - (step - 1) % cfg.log_every
+            saved = f" The last checkpoint is step {self.last_ckpt}." if self.last_ckpt else ""
+            raise FloatingPointError(
+                f"training diverged by step {step}: the mean {name} of steps {start}-{step} is "
+                f"{value:.4g}, more than {ratio:g} x its value at step {ref['step']} ({first:.4g}; "
+                f"TrainConfig.{field}). Try a lower learning_rate (now {cfg.learning_rate}) or set "
+                f"grad_clip (now {cfg.grad_clip}), and check the data of those steps "
+                f"(train.batch_indices(seed={cfg.seed}, step={start}, ...)).{saved}")
+
     @property
     def last_ckpt(self) -> int | None:
         return self.ckpts.last_saved if self.ckpts is not None else None
@@ -528,7 +585,8 @@ class _Loop:
 
     def _save(self, step, state):
         if self.ckpts is not None:
-            self.ckpts.save(step, state, {"run": self.run_id, "history": self.history})
+            self.ckpts.save(step, state, {"run": self.run_id, "history": self.history,
+                                          "guard": self.guard})
 
 
 def _json_number(value):

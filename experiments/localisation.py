@@ -75,16 +75,23 @@ class Config:
 
     def __post_init__(self):
         if self.image_width < 64 or self.image_height < 48:
-            raise ValueError(f"image size must be at least 64 x 48 pixels, got {self.image_width} x {self.image_height}")
+            raise ValueError(f"--image-width x --image-height must be at least 64 x 48 pixels, got "
+                             f"{self.image_width} x {self.image_height}")
         if not self.keyframe_spacing > 0 or not self.repeat_spacing > 0:
-            raise ValueError(f"keyframe_spacing and repeat_spacing must be > 0 m, got "
+            raise ValueError(f"--keyframe-spacing and --repeat-spacing must be > 0 m, got "
                              f"{self.keyframe_spacing}, {self.repeat_spacing}")
-        if self.n_words < 2 or self.restarts < 1 or self.threshold <= 0 or self.max_train < 10:
-            raise ValueError(f"need n_words >= 2, restarts >= 1, threshold > 0, max_train >= 10; got "
-                             f"{self.n_words}, {self.restarts}, {self.threshold}, {self.max_train}")
+        for name, value, low in (("n_words", self.n_words, 2), ("restarts", self.restarts, 1),
+                                 ("max_train", self.max_train, 10), ("n_features", self.n_features, 1),
+                                 ("vocab_iterations", self.vocab_iterations, 1)):
+            if value < low:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {value}")
+        for name in ("threshold", "focal_px", "costmap_cell", "costmap_max_offset"):
+            if not 0 < getattr(self, name) < float("inf"):
+                raise ValueError(f"--{name.replace('_', '-')} must be a finite number > 0, got "
+                                 f"{getattr(self, name)}")
         unknown = set(self.train_offsets) - set(CollectConfig().offsets)
         if unknown or not self.train_offsets or len(set(self.train_offsets)) == len(CollectConfig().offsets):
-            raise ValueError(f"train_offsets must be a proper, non-empty subset of {CollectConfig().offsets}, "
+            raise ValueError(f"--train-offsets (train_offsets) must be a proper, non-empty subset of {CollectConfig().offsets}, "
                              f"got {self.train_offsets}")
 
     @property

@@ -101,6 +101,8 @@ class Config(tracking.TrainingFields):
                                  f"{getattr(self, name)}")
         if self.seq_len < self.shown + self.blanked:
             raise ValueError(f"--seq-len must hold one period, >= {self.shown + self.blanked}")
+        if "osm" in self.layouts:
+            tracking.require_examples("--osm-n-train", self.osm_n_train, self.batch_size)
         if self.kernel % 2 == 0:
             raise ValueError(f"--kernel must be odd, got {self.kernel}")
         unknown = set(self.models) - set(CONTEXT_NAMES)

@@ -49,6 +49,7 @@ import numpy as np
 
 from dtrack import filter as dt
 from dtrack import metrics, semantic
+from dtrack.bundle import config_to_json
 from experiments import figures, moving_sensor, results, tracking
 from experiments import static_intersection as si_exp
 
@@ -131,6 +132,9 @@ class Config(tracking.OptimiserFields):
         if not self.untrained_seeds or len(set(self.untrained_seeds)) != len(self.untrained_seeds):
             raise ValueError(f"--untrained-seeds must be one or more distinct integers, got "
                              f"{list(self.untrained_seeds)}")
+        tracking.require_examples("--n-label-train", self.n_label_train, self.batch_size)
+        tracking.require_examples("--ms-n-train", self.ms_n_train, self.ms_batch_size,
+                                  "--ms-batch-size")
         for flag, name, presets in (("--trackers", self.trackers, si_exp.PRESETS),
                                     ("--ms-preset", self.ms_preset, moving_sensor.PRESETS)):
             if name not in presets:
@@ -275,12 +279,26 @@ def fit_head(cfg: Config, name: str, tcfg, tracker, head, splits, shown, *, weig
     params, fit = semantic.train_head(
         jax.random.key(0), tcfg, head, tracker, batches(splits, shown, cached),
         len(splits["train"]["ego"]), len(splits["val"]["ego"]), tc, freeze_tracker=frozen,
-        weights=weights, ckpt_dir=ckpt, progress=cfg.progress)
+        weights=weights, ckpt_dir=ckpt, progress=cfg.progress,
+        fingerprint=head_fingerprint(tcfg, head, tracker, splits, shown, frozen, weights))
     summary = {"best_step": fit.best_step, "best_val_loss": fit.best_val,
                "epochs_to_converge": fit.best_step * tc.batch_size / len(splits["train"]["ego"]),
                "steps_run": fit.steps_run, "stopped_early": fit.stopped_early,
                "train_wall_s": fit.wall_time}
     return params, summary
+
+
+def head_fingerprint(tcfg, head, tracker, splits, shown, frozen, weights) -> dict:
+    """What identifies a head's training run beyond its TrainConfig: the tracker (config and
+    parameters), the head, the labelled data, the schedule, freezing and class weights."""
+    fields = ("visibility", "occupancy", "ego", "labels", "label_mask")
+    return {"model": config_to_json(tcfg), "head": dataclasses.asdict(head),
+            "tracker": tracking.digest({jax.tree_util.keystr(p): np.asarray(x) for p, x in
+                                        jax.tree_util.tree_flatten_with_path(tracker)[0]}),
+            "data": tracking.digest({f"{s}/{k}": v for s in ("train", "val")
+                                     for k, v in splits[s].items() if k in fields}),
+            "shown": [bool(v) for v in np.asarray(shown)], "frozen": bool(frozen),
+            "weights": None if weights is None else [float(w) for w in np.asarray(weights)]}
 
 
 def table_rows(cfg: Config) -> list[tuple[str, str, bool, bool, int | None]]:

@@ -28,7 +28,8 @@ converge no model, and the sigmoid RNNs (RNNS) have not yet learnt to copy the f
 shown, so quick gives them `rnn_steps=1500` with `rnn_patience=6`: `converged`'s budget, on the
 same trajectory (see docs/design.md). A fresh quick run is therefore about an hour on 2 CPU cores
 (the RNNs' 1500 steps took 57 min on one core); `--rnn-steps 200` with a new `--ckpt-root` gives
-the 35-minute run of 200 steps per model (a checkpoint past a budget is restored as it is).
+the 35-minute run of 200 steps per model (a new root, because a checkpoint past a budget is
+refused rather than reported as the shorter run).
 `converged` is `quick` trained on, up to 1500 steps, until the validation loss has not improved
 for 6 evaluations (300 steps); it shares quick's data and trajectory, so it can start from
 quick's step-200 checkpoints copied into `checkpoints/static_intersection/converged/` (and

@@ -8,6 +8,8 @@ on the fly, so 800 sequences of 20 x 45 x 45 take ~65 MB.
 """
 from __future__ import annotations
 
+import hashlib
+import os
 import pathlib
 import time
 from dataclasses import dataclass
@@ -19,6 +21,7 @@ import numpy as np
 
 from dtrack import filter as dt
 from dtrack import metrics, train
+from dtrack.bundle import config_to_json
 
 UINT8_FIELDS = ("visibility", "occupancy", "unoccluded", "dynamic", "layout")
 INT8_FIELDS = ("classes",)  # per-cell class codes of a simulator
@@ -58,6 +61,13 @@ class OptimiserFields:
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got "
                                  f"{getattr(self, name)}")
+        try:  # every TrainConfig check, at parse time and under the flag's name
+            self.optimiser_config()
+        except ValueError as err:
+            field = str(err).split(" ", 1)[0].removeprefix("TrainConfig.")
+            raise ValueError(str(err).replace(f"TrainConfig.{field}", flag(field), 1)) from None
+        for name in ("out", "ckpt_root"):
+            writable_folder(getattr(self, name), flag(name))
 
     def optimiser_config(self, *, seed: int = 0, steps: int | None = None,
                          batch_size: int | None = None) -> train.TrainConfig:
@@ -69,6 +79,30 @@ class OptimiserFields:
                                  grad_clip=self.grad_clip, eval_every=self.eval_every,
                                  patience=self.patience, ckpt_every=self.ckpt_every,
                                  log_every=min(50, self.eval_every), seed=seed)
+
+
+def flag(field: str) -> str:
+    """The command-line flag of a config field: `ckpt_root` -> `--ckpt-root`."""
+    return "--" + field.replace("_", "-")
+
+
+def writable_folder(path: str, name: str) -> None:
+    """ValueError naming `name` unless `path` is, or can be created as, a writable folder."""
+    where = pathlib.Path(path).expanduser().absolute()
+    for parent in (where, *where.parents):
+        if parent.exists():
+            if not parent.is_dir():
+                raise ValueError(f"{name} {path!r}: {parent} is a file, not a folder")
+            if not os.access(parent, os.W_OK | os.X_OK):
+                raise ValueError(f"{name} {path!r}: the folder {parent} is not writable")
+            return
+
+
+def require_examples(name: str, n: int, batch: int, batch_name: str = "--batch-size") -> None:
+    """ValueError unless `n` training examples fill at least one batch of `batch`."""
+    if n < batch:
+        raise ValueError(f"{name} ({n}) must be >= {batch_name} ({batch}): one step needs a "
+                         f"full batch of training sequences")
 
 
 @dataclass(frozen=True)
@@ -87,6 +121,13 @@ class TrainingFields(OptimiserFields):
         super().__post_init__()
         if self.runs < 1:
             raise ValueError(f"--runs must be >= 1, got {self.runs}")
+        for name in ("data_seed", "init_seed"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{flag(name)} must be >= 0, got {getattr(self, name)}")
+        if hasattr(self, "n_train"):
+            require_examples("--n-train", self.n_train, self.batch_size)
+        if getattr(self, "n_val", 0) < 0:
+            raise ValueError(f"--n-val must be >= 0, got {self.n_val}")
 
     def train_config(self, run: int) -> train.TrainConfig:
         """`dtrack.train.TrainConfig` of run `run` (its shuffling seed is init_seed + run)."""
@@ -146,11 +187,39 @@ def schedule(seq_len: int, shown: int, blanked: int) -> np.ndarray:
     return period < shown
 
 
+def digest(arrays: dict) -> str:
+    """sha256 of named arrays (names, dtypes, shapes and bytes): the identity of a dataset."""
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}:{a.dtype.str}:{a.shape};".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def fingerprint(tcfg: dt.TrackerConfig, train_data: dict, val_data: dict, shown: np.ndarray,
+                keep: np.ndarray | None = None, data_seed: int | None = None) -> dict:
+    """What identifies a tracker's training run beyond its `TrainConfig` (`dtrack.train.fit`
+    stores it with the checkpoints): the data seed, the identity (sha256) of the training and
+    validation sequences, the show/blank schedule, the kept cells and the model config."""
+    fields = ("visibility", "occupancy", "ego", "layout")
+    return {"data_seed": data_seed,
+            "data": digest({f"{split}/{k}": v for split, d in (("train", train_data),
+                                                                ("val", val_data))
+                            for k, v in d.items() if k in fields}),
+            "shown": [bool(s) for s in np.asarray(shown)],
+            "keep": None if keep is None else digest({"keep": np.asarray(keep, bool)}),
+            "model": config_to_json(tcfg)}
+
+
 def train_tracker(cfg: dt.TrackerConfig, init_key: jax.Array, train_data: dict, val_data: dict,
                   shown: np.ndarray, train_cfg: train.TrainConfig,
                   ckpt_dir: pathlib.Path | None, progress: bool = True,
-                  keep: np.ndarray | None = None) -> train.FitResult:
-    """Self-supervised training of `cfg` (loss on visible cells, blanked inputs), resumable."""
+                  keep: np.ndarray | None = None, data_seed: int | None = None
+                  ) -> train.FitResult:
+    """Self-supervised training of `cfg` (loss on visible cells, blanked inputs), resumable;
+    the checkpoints carry `fingerprint(...)` of the run. An empty `val_data` (no sequences)
+    trains without validation."""
     params = dt.init_params(init_key, cfg)
 
     def loss_fn(p, batch, key):
@@ -161,8 +230,10 @@ def train_tracker(cfg: dt.TrackerConfig, init_key: jax.Array, train_data: dict, 
     def make_batch(split, idx):
         return batch_of(train_data if split == "train" else val_data, idx, shown, keep)
 
-    return train.fit(params, loss_fn, make_batch, len(train_data["ego"]), len(val_data["ego"]),
-                     train_cfg, ckpt_dir=ckpt_dir, progress=progress)
+    n_val = len(val_data["ego"]) if "ego" in val_data else 0  # materialise() of no keys is {}
+    return train.fit(params, loss_fn, make_batch, len(train_data["ego"]), n_val, train_cfg,
+                     ckpt_dir=ckpt_dir, progress=progress,
+                     fingerprint=fingerprint(cfg, train_data, val_data, shown, keep, data_seed))
 
 
 def train_and_select(cfg, tcfg: dt.TrackerConfig, data: dict, shown: np.ndarray,
@@ -180,7 +251,8 @@ def train_and_select(cfg, tcfg: dt.TrackerConfig, data: dict, shown: np.ndarray,
         ckpt = pathlib.Path(f"{ckpt_base}_run{run}").resolve()
         fit = train_tracker(tcfg, jax.random.key(cfg.init_seed + run), data["train"],
                             data["val"], shown, cfg.train_config(run), ckpt,
-                            progress=cfg.progress, keep=keep)
+                            progress=cfg.progress, keep=keep,
+                            data_seed=getattr(cfg, "data_seed", None))
         summaries.append({"run": run, "best_val_loss": fit.best_val, "best_step": fit.best_step,
                           "epochs_to_converge": fit.best_step * cfg.batch_size / n_train,
                           "steps_run": fit.steps_run, "stopped_early": fit.stopped_early,

@@ -6,7 +6,7 @@ computes in float64 under a scoped ``jax.enable_x64`` and returns float64 NumPy 
 JAX default dtype (float32, relied on by ``dtrack``) is left untouched. See docs/gpenv.md.
 """
 
-from gpenv.fit import fit
+from gpenv.fit import ConvergenceWarning, fit
 from gpenv.gp import (
     FitInfo,
     FittedGP,
@@ -20,6 +20,7 @@ from gpenv.kernels import KERNELS, Blocks, GPParams, gram, kernel_pair
 
 __all__ = [
     "Blocks",
+    "ConvergenceWarning",
     "FitInfo",
     "FittedGP",
     "GPParams",

@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -36,6 +37,10 @@ from gpenv.gp import (
     unconstrain,
 )
 from gpenv.kernels import Blocks, GPParams, check_inputs, check_kernel, check_targets, run_in_float64, self_sq_dists
+
+
+class ConvergenceWarning(RuntimeWarning):
+    """``fit`` stopped at ``max_iter`` before its gtol / ftol rules were met."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -189,13 +194,24 @@ def fit(
       noise_floor: lower bound on the noise variance, in units of the normalised target variance.
     Returns:
       FittedGP with natural-unit params, the factorisation for ``predict`` and a ``FitInfo``.
+    Raises:
+      ValueError: fewer than 2 points, NaN/inf inputs or targets, or values whose squares
+        overflow float64. FloatingPointError: the optimiser ended at non-finite parameters or
+        likelihood. A fit that stops at ``max_iter`` warns (``ConvergenceWarning``) and reports
+        ``info.converged = False``.
     """
     t0 = time.perf_counter()
     blocks, kernel = Blocks.coerce(blocks), check_kernel(kernel)
-    x = check_inputs(x, blocks)
+    x = check_inputs(x, blocks, min_points=2, why=" to fit hyperparameters (condition() takes "
+                     "given ones)")
     y = check_targets(y, x.shape[0])
-    if restarts < 1:
-        raise ValueError(f"restarts: expected >= 1, got {restarts}")
+    for name, value, low in (("restarts", restarts, 1), ("screen_size", screen_size, 2),
+                             ("screen_steps", screen_steps, 0), ("max_iter", max_iter, 1)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+            raise ValueError(f"{name}: expected an integer >= {low}, got {value!r}")
+    for name, value in (("screen_lr", screen_lr), ("gtol", gtol), ("noise_floor", noise_floor)):
+        if not (isinstance(value, (int, float, np.floating)) and 0 < value < math.inf):
+            raise ValueError(f"{name}: expected a finite number > 0, got {value!r}")
     y_mean, y_std = normalise_targets(y, normalise)
     y_n = (y - y_mean) / y_std
     n = x.shape[0]
@@ -216,8 +232,16 @@ def fit(
     if not np.isfinite(screen_nll[start]):
         start, U = 0, U0  # every screened start failed: fall back to the data-driven one
 
-    u, _, gmax, iters, evals, done = _full(U[start], d2, y_n, max_iter=max_iter, **opt_kw)
+    u, nll, gmax, iters, evals, done = _full(U[start], d2, y_n, max_iter=max_iter, **opt_kw)
     del d2
+    if not (np.all(np.isfinite(np.asarray(u))) and np.isfinite(float(nll))):
+        raise FloatingPointError(
+            f"gpenv.fit: the optimiser ended at non-finite hyperparameters or likelihood "
+            f"(u = {np.asarray(u)}, NLL = {float(nll)}); check x and y for extreme scales")
+    if not bool(done):
+        warnings.warn(f"gpenv.fit: L-BFGS stopped at max_iter={max_iter} before converging (max "
+                      f"|dNLL/du| = {float(gmax):.3g} > gtol = {gtol:g}); raise max_iter or check "
+                      f"the data", ConvergenceWarning, stacklevel=3)
     ls, sf2, sn2 = constrain(np.asarray(u), noise_floor, xp=np)
     params_n = GPParams(ls, np.sqrt(sf2), np.sqrt(sn2))
     init = GPParams(ls0, np.float64(y_std * math.sqrt(sf2_0)), np.float64(y_std * math.sqrt(sn2_0)))

@@ -222,7 +222,7 @@ def log_marginal_likelihood(params: GPParams, x, y, blocks, kernel: str = "mater
     """
     blocks, kernel = Blocks.coerce(blocks), check_kernel(kernel)
     params = check_params(params, blocks)
-    x = check_inputs(x, blocks)
+    x = check_inputs(x, blocks, min_points=1)
     y = check_targets(y, x.shape[0])
     lml, _, _, _, ok = _lml_natural(params, x, y, blocks, kernel)
     if not bool(ok):
@@ -337,7 +337,7 @@ def condition(
     """
     blocks, kernel = Blocks.coerce(blocks), check_kernel(kernel)
     params = check_params(params, blocks)
-    x = check_inputs(x, blocks)
+    x = check_inputs(x, blocks, min_points=1)
     y = check_targets(y, x.shape[0])
     y_mean, y_std = normalise_targets(y, normalise)
     params_n = GPParams(params.lengthscales, params.signal_std / y_std, params.noise_std / y_std)
@@ -364,7 +364,10 @@ def predict(fitted: FittedGP, xq, *, batch_size: int = 4096) -> Prediction:
     Memory is O(batch_size * N) whatever Q is. ``var_latent`` is the variance of f(x*);
     ``var_noisy`` adds noise_std^2 (compare it to scikit-learn's ``return_std`` squared).
     """
-    if batch_size < 1:
+    if not isinstance(fitted, FittedGP):
+        raise TypeError(f"fitted: expected a FittedGP (from fit or condition), got "
+                        f"{type(fitted).__name__}")
+    if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
         raise ValueError(f"batch_size: expected a positive int, got {batch_size}")
     xq = check_inputs(xq, fitted.blocks, "xq")
     q = xq.shape[0]

@@ -135,22 +135,48 @@ def check_params(params: GPParams, blocks: Blocks) -> GPParams:
     return GPParams(ls, sf, sn)
 
 
-def check_inputs(x, blocks: Blocks, name: str = "x") -> np.ndarray:
-    """Host float64 copy of inputs ``x`` (N, D); ValueError on a wrong shape or NaN."""
+def _real(arr: np.ndarray, name: str) -> None:
+    if not (np.issubdtype(arr.dtype, np.bool_) or np.issubdtype(arr.dtype, np.integer)
+            or np.issubdtype(arr.dtype, np.floating)):
+        raise TypeError(f"{name}: expected real numbers, got dtype {arr.dtype}")
+
+
+def _squares_finite(arr: np.ndarray, name: str, why: str) -> None:
+    """ValueError when squaring ``arr`` overflows float64 (|values| above ~1e154)."""
+    with np.errstate(over="ignore"):
+        ok = np.isfinite(np.sum(arr * arr))
+    if not ok:
+        raise ValueError(f"{name}: values up to {np.max(np.abs(arr)):.3g} overflow float64 when "
+                         f"squared ({why}); rescale them")
+
+
+def check_inputs(x, blocks: Blocks, name: str = "x", min_points: int = 0,
+                 why: str = "") -> np.ndarray:
+    """Host float64 copy of inputs ``x`` (N, D), N >= ``min_points``; ValueError on a wrong
+    shape, too few points, NaN/inf, or values whose squared distances overflow."""
     arr = np.asarray(x)
+    _real(arr, name)
     if arr.ndim != 2 or arr.shape[1] != blocks.dim:
         raise ValueError(
             f"{name}: expected shape (N, {blocks.dim}) for blocks {blocks.sizes}, got {arr.shape}"
         )
-    return as_f64(arr, name)
+    if arr.shape[0] < min_points:
+        raise ValueError(f"{name}: needs at least {min_points} point(s){why}, got {arr.shape[0]}")
+    out = as_f64(arr, name)
+    _squares_finite(out, name, "the kernels use squared distances")
+    return out
 
 
 def check_targets(y, n: int, name: str = "y") -> np.ndarray:
-    """Host float64 copy of targets ``y`` (N,); ValueError on a wrong shape or NaN."""
+    """Host float64 copy of targets ``y`` (N,); ValueError on a wrong shape, NaN/inf, or
+    values whose squares overflow."""
     arr = np.asarray(y)
+    _real(arr, name)
     if arr.shape != (n,):
         raise ValueError(f"{name}: expected shape ({n},) to match x, got {arr.shape}")
-    return as_f64(arr, name)
+    out = as_f64(arr, name)
+    _squares_finite(out, name, "the likelihood needs y^T K^-1 y")
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
