@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from dtrack.configs import LayerSpec, TrackerConfig
-from dtrack.conv import conv2d
+from dtrack.conv import conv2d, conv2d_one_map
 from dtrack.dynconv import dynamic_conv
 from dtrack.layout_net import init_layout_net, layout_context
 
@@ -77,10 +77,10 @@ def gru_step(params: Params, h: jax.Array, x: jax.Array, spec: LayerSpec,
       h': `(..., H, W, C)`.
     """
     c, ctx = spec.features, ctx or {}
-    gates = conv2d(jnp.concatenate([x, h], -1), params["w_gates"], spec.dilation)
+    gates = conv2d((x, h), params["w_gates"], spec.dilation)
     gates = jax.nn.sigmoid(gates + params["b_gates"] + ctx.get("b_gates", 0.0))
     f, r = gates[..., :c], gates[..., c:]
-    z = jnp.concatenate([x, r * h], -1)
+    z = (x, r * h)
     if "kernels" in ctx:
         kernels = jnp.broadcast_to(ctx["kernels"], h.shape[:-1] + ctx["kernels"].shape[-2:])
         cand = jnp.tanh(dynamic_conv(conv2d(z, params["w_mix"]), kernels, spec.dilation))
@@ -92,8 +92,7 @@ def gru_step(params: Params, h: jax.Array, x: jax.Array, spec: LayerSpec,
 
 def rnn_step(params: Params, h: jax.Array, x: jax.Array, spec: LayerSpec) -> jax.Array:
     """Original Deep Tracking recurrent layer: h' = sigmoid(W * [x, h] + b)."""
-    return jax.nn.sigmoid(conv2d(jnp.concatenate([x, h], -1), params["w"], spec.dilation)
-                          + params["b"])
+    return jax.nn.sigmoid(conv2d((x, h), params["w"], spec.dilation) + params["b"])
 
 
 def layer_step(params: Params, h: jax.Array, x: jax.Array, spec: LayerSpec,
@@ -161,7 +160,7 @@ def decode(params: Params, hs: tuple[jax.Array, ...], cfg: TrackerConfig) -> jax
     decoder; the sigmoid is left to the caller so that the loss can use stable log-sigmoids)."""
     feats = jnp.concatenate(hs, -1) if cfg.decode == "all" else hs[-1]
     dec = params["decoder"]
-    return (conv2d(feats, dec["w"]) + dec["b"])[..., 0]
+    return conv2d_one_map(feats, dec["w"]) + dec["b"][0]
 
 
 def count_params(params: Params) -> int:

@@ -1,4 +1,4 @@
-"""'Same'-padded 2D convolution whose backward pass stays fast inside `lax.scan`.
+"""'Same'-padded 2D convolutions whose backward passes stay fast inside `lax.scan`.
 
 Why this exists: on XLA:CPU (jaxlib 0.10.2) the input- and weight-gradient convolutions that
 JAX's autodiff emits for `lax.conv_general_dilated` run 10-40x slower when they sit inside a
@@ -10,13 +10,18 @@ a custom VJP that expresses both gradients as ordinary forward convolutions in c
 NHWC/HWIO layout:
 
 * input gradient: the forward convolution of the output cotangent with the spatially flipped,
-  in/out-transposed kernel (same dilation, same symmetric padding);
-* weight gradient: a 'VALID' forward convolution in which the input channels play the role of the
+  in/out-transposed kernel (same dilation, same symmetric padding), computed only for the inputs
+  that are differentiated (a cell's observation is not);
+* weight gradient: 'VALID' forward convolutions in which the input channels play the role of the
   batch, the batch plays the role of the input features, the cotangent is the (H x W) kernel and
   the window stride equals the dilation, so each output position is one kernel tap.
 
-Both are exact (they are the same sums, reordered), so `conv2d` and `conv2d_reference` agree to
-float rounding; `tests/test_conv.py` checks values and gradients against the reference.
+`conv2d_one_map` is the decoder's convolution to a single map, which the convolution kernels run
+at a tenth of their usual rate: it is a 1x1 convolution to one channel per tap followed by a
+shifted sum of the taps, and its gradients are the same two steps in reverse.
+
+All are exact (the same sums, reordered), so they agree with `conv2d_reference` to float
+rounding; `tests/test_conv.py` checks values and gradients against it.
 """
 from __future__ import annotations
 
@@ -25,6 +30,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 from jax import lax
+from jax.custom_derivatives import SymbolicZero
 
 _DN = ("NHWC", "HWIO", "NHWC")
 
@@ -44,7 +50,7 @@ def _check(x: jax.Array, w: jax.Array) -> None:
 
 def conv2d_reference(x: jax.Array, w: jax.Array, dilation: int = 1) -> jax.Array:
     """Plain `lax.conv_general_dilated` with 'same' padding; autodiff by JAX. Same contract as
-    `conv2d`.
+    `conv2d` for one input array.
 
     Use it for convolutions applied outside a loop to a whole stacked sequence (the semantic
     heads): there XLA:CPU runs JAX's own gradient convolutions several times faster than
@@ -59,51 +65,163 @@ def conv2d_reference(x: jax.Array, w: jax.Array, dilation: int = 1) -> jax.Array
     return y.reshape(lead + y.shape[1:])
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(2,))
-def _conv4(x: jax.Array, w: jax.Array, dilation: int) -> jax.Array:
+def _forward(x: jax.Array, w: jax.Array, dilation: int) -> jax.Array:
     pad = _padding(w.shape[0], dilation)
     return lax.conv_general_dilated(x, w, (1, 1), (pad, pad), rhs_dilation=(dilation, dilation),
                                     dimension_numbers=_DN)
 
 
-def _conv4_fwd(x, w, dilation):
-    return _conv4(x, w, dilation), (x, w)
+def _input_grad(g: jax.Array, w: jax.Array, dilation: int) -> jax.Array:
+    """Correlate the cotangent `(N, H, W, C_out)` with the flipped kernel, C_out -> C_in."""
+    return _forward(g, jnp.flip(w, (0, 1)).transpose(0, 1, 3, 2), dilation)
 
 
-def _conv4_bwd(dilation, res, g):
-    x, w = res
-    k = w.shape[0]
+# XLA:CPU hands a convolution to YNNPACK when it has more than 16 input or output features, and
+# to Eigen otherwise. For the weight gradient's shape (an H x W kernel, the batch as features)
+# Eigen is 1.5-5x faster (`python -m experiments.benchmark_tracking`, table
+# `weight_gradient`), so it is split into convolutions of at most this many output features.
+_EIGEN_FEATURES = 16
+
+
+def _weight_grad(x: jax.Array, g: jax.Array, k: int, dilation: int) -> jax.Array:
+    """dw[a, b, i, o] = sum_{n,y,x} xpad[n, y + a*d, x + b*d, i] * g[n, y, x, o], `(k, k, C_in,
+    C_out)`: 'VALID' convolutions in which the input channels play the batch, the batch the
+    input features and the cotangent the (H x W) kernel, so each output position is one tap."""
     pad = _padding(k, dilation)
-    # Input gradient: correlate the cotangent with the flipped kernel, C_out -> C_in.
-    w_t = jnp.flip(w, (0, 1)).transpose(0, 1, 3, 2)
-    dx = lax.conv_general_dilated(g, w_t, (1, 1), (pad, pad), rhs_dilation=(dilation, dilation),
-                                  dimension_numbers=_DN)
-    # Weight gradient: dw[a, b, i, o] = sum_{n,y,x} xpad[n, y + a*d, x + b*d, i] * g[n, y, x, o].
     xp = jnp.pad(x, ((0, 0), pad, pad, (0, 0)))
     lhs = xp.transpose(3, 1, 2, 0)  # (C_in, H + 2p, W + 2p, N): channels as batch
     rhs = g.transpose(1, 2, 0, 3)  # (H, W, N, C_out): the cotangent as an HWIO kernel
-    dw = lax.conv_general_dilated(lhs, rhs, (dilation, dilation), "VALID",
-                                  dimension_numbers=_DN)  # (C_in, k, k, C_out)
-    return dx.astype(x.dtype), dw.transpose(1, 2, 0, 3).astype(w.dtype)
+    c_out = g.shape[-1]
+    n = -(-c_out // _EIGEN_FEATURES)
+    bounds = [c_out * i // n for i in range(n + 1)]
+    dw = jnp.concatenate([lax.conv_general_dilated(lhs, rhs[..., lo:hi], (dilation, dilation),
+                                                   "VALID", dimension_numbers=_DN)
+                          for lo, hi in zip(bounds[:-1], bounds[1:])], -1)  # (C_in, k, k, C_out)
+    return dw.transpose(1, 2, 0, 3)
 
 
-_conv4.defvjp(_conv4_fwd, _conv4_bwd)
+@partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _conv_parts(dilation: int, w: jax.Array, *parts: jax.Array) -> jax.Array:
+    return _forward(jnp.concatenate(parts, -1), w, dilation)
 
 
-def conv2d(x: jax.Array, w: jax.Array, dilation: int = 1) -> jax.Array:
+def _conv_parts_fwd(dilation, w, *parts):
+    values = tuple(p.value for p in parts)
+    # Which inputs are differentiated travels to the backward pass as static shapes. The parts,
+    # not their concatenation, are kept: a cell's input and state are residuals of the scan
+    # anyway, so they are stored once.
+    tags = (jnp.zeros((int(w.perturbed), 0)),) + tuple(
+        jnp.zeros((int(p.perturbed), p.value.shape[-1])) for p in parts)
+    return _forward(jnp.concatenate(values, -1), w.value, dilation), (values, w.value, tags)
+
+
+def _conv_parts_bwd(dilation, res, g):
+    values, w, tags = res
+    x = jnp.concatenate(values, -1)
+    if isinstance(g, SymbolicZero):
+        g = jnp.zeros(g.shape, g.dtype)
+    wanted = [t.shape[0] == 1 for t in tags[1:]]
+    starts = [0]
+    for t in tags[1:]:
+        starts.append(starts[-1] + t.shape[1])
+    grads = [None] * len(wanted)
+    if any(wanted):  # one convolution for the span of the differentiated parts
+        lo = starts[wanted.index(True)]
+        hi = starts[len(wanted) - wanted[::-1].index(True)]
+        dx = _input_grad(g, w[:, :, lo:hi], dilation).astype(x.dtype)
+        for i, want in enumerate(wanted):
+            if want:
+                grads[i] = dx[..., starts[i] - lo:starts[i + 1] - lo]
+    dw = _weight_grad(x, g, w.shape[0], dilation).astype(w.dtype) if tags[0].shape[0] else None
+    return (dw, *grads)
+
+
+_conv_parts.defvjp(_conv_parts_fwd, _conv_parts_bwd, symbolic_zeros=True)
+
+
+def conv2d(x: jax.Array | tuple[jax.Array, ...], w: jax.Array, dilation: int = 1) -> jax.Array:
     """Stride-1 'same' convolution with a scan-friendly custom VJP.
 
     Args:
       x: `(..., H, W, C_in)` feature maps; any number of leading (batch) dims, which are folded
-        into the convolution's batch so that no batched/grouped convolution is ever emitted.
+        into the convolution's batch so that no batched/grouped convolution is ever emitted. Or
+        a tuple of such maps, convolved as their concatenation along channels: the input
+        gradient is then computed only for the parts being differentiated (for a cell's
+        `(observation, state)`, the state's share).
       w: `(k, k, C_in, C_out)` kernel, k odd.
       dilation: kernel dilation (thesis 4.2.2: 2**(layer-1) for the dilated models).
 
     Returns:
       `(..., H, W, C_out)`; zero padding, output cell (i, j) centred on input cell (i, j).
     """
+    parts = tuple(x) if isinstance(x, (tuple, list)) else (x,)
+    lead = parts[0].shape[:-3]
+    if any(p.shape[:-1] != parts[0].shape[:-1] for p in parts):
+        raise ValueError(f"conv2d: the parts of x must share (..., H, W), got "
+                         f"{[p.shape for p in parts]}")
+    _check(jax.ShapeDtypeStruct(lead + parts[0].shape[-3:-1] + (sum(p.shape[-1] for p in parts),),
+                                parts[0].dtype), w)
+    y = _conv_parts(int(dilation), w, *(p.reshape((-1,) + p.shape[-3:]) for p in parts))
+    return y.reshape(lead + y.shape[1:])
+
+
+# ----------------------------------------------------------------------------- one output map
+def _tap_sum(p: jax.Array, k: int, dilation: int) -> jax.Array:
+    """`y[i, j] = sum_{a,b} p[i + d (a - k//2), j + d (b - k//2), a k + b]`, zero outside:
+    `(N, H, W, k*k)` -> `(N, H, W)`."""
+    h, w = p.shape[1:3]
+    pad = _padding(k, dilation)
+    pp = jnp.pad(p, ((0, 0), pad, pad, (0, 0)))
+    d = dilation
+    return sum(pp[:, a * d:a * d + h, b * d:b * d + w, a * k + b]
+               for a in range(k) for b in range(k))
+
+
+def _tap_spread(g: jax.Array, k: int, dilation: int) -> jax.Array:
+    """The adjoint of `_tap_sum`: `(N, H, W)` -> `(N, H, W, k*k)`."""
+    h, w = g.shape[1:3]
+    half = _padding(k, dilation)[0]
+    gp = jnp.pad(g, ((0, 0), (half, half), (half, half)))
+    d = dilation
+    return jnp.stack([gp[:, 2 * half - a * d:2 * half - a * d + h, 2 * half - b * d:
+                         2 * half - b * d + w] for a in range(k) for b in range(k)], -1)
+
+
+def _tap_matrix(w: jax.Array) -> jax.Array:
+    """`(k, k, C, 1)` -> `(C, k*k)`, taps in row-major order."""
+    k, c = w.shape[0], w.shape[2]
+    return w[..., 0].reshape(k * k, c).T
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _one_map(x: jax.Array, w: jax.Array, dilation: int) -> jax.Array:
+    return _tap_sum(x @ _tap_matrix(w), w.shape[0], dilation)
+
+
+def _one_map_fwd(x, w, dilation):
+    return _one_map(x, w, dilation), (x, w)
+
+
+def _one_map_bwd(dilation, res, g):
+    x, w = res
+    k, c = w.shape[0], w.shape[2]
+    spread = _tap_spread(g, k, dilation)  # (N, H, W, k*k): the cotangent of every tap's map
+    dx = spread @ _tap_matrix(w).T
+    dm = jnp.einsum("nhwc,nhwt->tc", x, spread)
+    return dx.astype(x.dtype), dm.reshape(k, k, c, 1).astype(w.dtype)
+
+
+_one_map.defvjp(_one_map_fwd, _one_map_bwd)
+
+
+def conv2d_one_map(x: jax.Array, w: jax.Array, dilation: int = 1) -> jax.Array:
+    """`conv2d(x, w, dilation)[..., 0]` for a kernel with one output map, `w` `(k, k, C_in, 1)`
+    (the occupancy decoder): `(..., H, W, C_in)` -> `(..., H, W)`. Computed as the 1x1
+    convolution to one map per tap, then the sum of the taps' maps each shifted by its offset;
+    custom VJP, scan-friendly."""
     _check(x, w)
+    if w.shape[3] != 1:
+        raise ValueError(f"conv2d_one_map: w must have one output map, got shape {w.shape}")
     lead = x.shape[:-3]
-    x4 = x.reshape((-1,) + x.shape[-3:])
-    y = _conv4(x4, w, int(dilation))
+    y = _one_map(x.reshape((-1,) + x.shape[-3:]), w, int(dilation))
     return y.reshape(lead + y.shape[1:])

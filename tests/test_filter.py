@@ -1,11 +1,14 @@
-"""The public filter API: shapes, scan == Python loop, blanking, ego handling, input errors."""
+"""The public filter API: shapes, scan == Python loop, blanking, ego handling, input errors, and
+the training loss against the same filter on plain convolutions."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from dtrack import cell, layout_net
 from dtrack import filter as dt
-from dtrack.configs import NAMES, build
+from dtrack.configs import NAMES, LayerSpec, build
+from dtrack.conv import conv2d_reference
 
 GRID = (12, 12)
 
@@ -136,3 +139,57 @@ def test_bad_inputs_raise_clear_errors():
         build("GRU9")
     with pytest.raises(ValueError, match="n_steps must be >= 1"):
         dt.predict(cfg, params, state, 0, jnp.zeros((0, 3)))
+
+
+def _plain_conv(x, w, dilation=1):
+    return conv2d_reference(jnp.concatenate(x, -1) if isinstance(x, tuple) else x, w, dilation)
+
+
+@pytest.mark.parametrize("name,overrides", [
+    ("GRU3_VO", {"layers": tuple(LayerSpec("gru", 8, 5) for _ in range(3))}),
+    ("GRU3DilConvBias_16", {}), ("RNN16_encoder", {}), ("DynamicKernels", {}),
+    ("DynamicBiases", {})])
+def test_training_loss_and_gradients_equal_plain_convolutions(name, overrides, monkeypatch):
+    # The shipped formulation (stacked-part convolutions, split weight gradients, the decoder by
+    # taps) against the same filter on plain lax convolutions and JAX's own autodiff.
+    cfg, params = _setup(name, **overrides)
+    obs = _obs(jax.random.key(10), (2,), t=6)
+    batch = {"visibility": obs[..., 0], "occupancy": obs[..., 1], "shown": jnp.arange(6) < 3,
+             "ego": jax.random.normal(jax.random.key(11), (2, 6, 3)) * jnp.array([0.5, 0.5, 0.2])}
+    if cfg.layout_channels:
+        batch["layout"] = jax.random.uniform(jax.random.key(12), (2, *GRID, cfg.layout_channels))
+    loss = lambda p: dt.sequence_loss(cfg, p, batch)[0]
+    got_loss, got = jax.jit(jax.value_and_grad(loss))(params)
+    monkeypatch.setattr(cell, "conv2d", _plain_conv)
+    monkeypatch.setattr(layout_net, "conv2d", _plain_conv)
+    monkeypatch.setattr(cell, "conv2d_one_map", lambda x, w: conv2d_reference(x, w)[..., 0])
+    want_loss, want = jax.jit(jax.value_and_grad(loss))(params)
+    assert abs(float(got_loss - want_loss)) <= 1e-5 * abs(float(want_loss))
+    for path, a, b in zip(*zip(*jax.tree_util.tree_flatten_with_path(got)[0]),
+                          jax.tree.leaves(want)):
+        rel = float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b)))
+        assert rel < 1e-5, (jax.tree_util.keystr(path), rel)
+
+
+@pytest.mark.parametrize("name", ["GRU3_VO", "GRU3DilConvBias_16", "RNN16_encoder"])
+def test_pytorch_reference_has_the_same_parameters_loss_and_gradients(name):
+    # experiments.torch_reference (the speed comparison's PyTorch twin) computes this filter.
+    pytest.importorskip("torch")
+    from experiments import torch_reference as tr
+
+    cfg, params = _setup(name)
+    params = jax.tree.map(lambda x: x + 0.1 * jax.random.normal(jax.random.key(13), x.shape),
+                          params)
+    obs = _obs(jax.random.key(14), (2,), t=5)
+    batch = {"visibility": obs[..., 0], "occupancy": obs[..., 1], "shown": jnp.arange(5) < 3,
+             "ego": jax.random.normal(jax.random.key(15), (2, 5, 3)) * jnp.array([0.5, 0.5, 0.2])}
+    loss, grads = jax.value_and_grad(lambda p: dt.sequence_loss(cfg, p, batch)[0])(params)
+    model = tr.from_dtrack(cfg, params)
+    torch_loss = tr.sequence_loss(model, tr.to_torch_batch(batch))
+    torch_loss.backward()
+    assert tr.count_params(model) == dt.count_params(params)
+    assert abs(torch_loss.item() - float(loss)) <= 1e-4 * abs(float(loss))
+    want = tr.from_dtrack(cfg, grads).state_dict()  # dtrack's gradients in PyTorch's layout
+    for key, p in model.named_parameters():
+        np.testing.assert_allclose(p.grad.numpy(), want[key].numpy(), rtol=1e-3, atol=1e-5,
+                                   err_msg=key)
