@@ -157,6 +157,9 @@ class FitResult:
     """Times `train_step` and `eval_step` were traced (compiled) in this call."""
     damaged_checkpoints: tuple[str, ...] = ()
     """`'<step>: <reason>'` of damaged checkpoint steps set aside before resuming (also warned)."""
+    train_time: float = math.nan
+    """Seconds of step loop over every call that built this run (resumes included), as
+    recorded with the newest checkpoint and this call's loop."""
 
 
 class CountingJit:
@@ -381,6 +384,7 @@ def fit(
     *,
     ckpt_dir: str | pathlib.Path | None = None,
     progress: bool = True,
+    desc: str = "fit",
     val_batch_size: int | None = None,
     fingerprint: Mapping[str, Any] | None = None,
 ) -> FitResult:
@@ -398,6 +402,7 @@ def fit(
       cfg: hyper-parameters.
       ckpt_dir: checkpoint directory; None trains without checkpoints.
       progress: show a tqdm bar (window-mean loss, last validation loss, ETA).
+      desc: the bar's label (what is being trained, on what).
       val_batch_size: examples per validation batch, `cfg.batch_size` by default.
       fingerprint: what identifies the run beyond `cfg` and the sizes, which `fit` cannot see
         (data seed and identity, schedule, model config): JSON values by name, stored with the
@@ -435,18 +440,19 @@ def fit(
         abstract = jax.eval_shape(make_init, init_params)
         restored = ckpts.restore(abstract, run_id, cfg.steps) if ckpts else None
         if restored is None:
-            state, resumed_from = make_init(init_params), 0
+            state, resumed_from, earlier = make_init(init_params), 0, 0.0
         else:
             state, history, resumed_from = restored.state, restored.record["history"], restored.step
             guard, damaged, first_batch = _guard_of(restored.record), restored.damaged, None
+            earlier = float(restored.record.get("train_time_s", 0.0))
         loop = _Loop(cfg, loss_fn, tx, make_batch, n_train, n_val, val_batch_size, ckpts,
-                     history, run_id, progress, guard)
+                     history, run_id, progress, guard, earlier, desc)
         state, stopped_early = loop.run(state, first_batch)
     finally:
         if ckpts:
             ckpts.close()
     result = _result(state, history, n_val, stopped_early, resumed_from, start_time, loop.traces)
-    return dataclasses.replace(result, damaged_checkpoints=damaged)
+    return dataclasses.replace(result, damaged_checkpoints=damaged, train_time=loop.train_time)
 
 
 def _guard_of(record: dict) -> dict | None:
@@ -465,8 +471,10 @@ class _Loop:
     """The step loop of `fit`: train, log, validate, checkpoint, with host syncs only there."""
 
     def __init__(self, cfg, loss_fn, tx, make_batch, n_train, n_val, val_batch_size, ckpts,
-                 history, run_id, progress, guard):
+                 history, run_id, progress, guard, earlier_time=0.0, desc="fit"):
+        self.desc = desc
         self.cfg, self.make_batch, self.n_train, self.n_val = cfg, make_batch, n_train, n_val
+        self.earlier_time, self.start = earlier_time, time.perf_counter()
         self.val_batch_size, self.ckpts, self.history = val_batch_size, ckpts, history
         self.run_id, self.progress = run_id, progress
         self.guard, self.first_metrics = guard, None  # the guard's reference, once it is read
@@ -485,7 +493,7 @@ class _Loop:
         step = int(state.step)
         stopped = self._patience_exhausted(int(state.evals_since_best))
         bar = tqdm(total=cfg.steps, initial=step, disable=not self.progress, unit="step",
-                   desc="fit", dynamic_ncols=True)
+                   desc=self.desc, dynamic_ncols=True)
         try:
             batch = first_batch
             while step < cfg.steps and not stopped:
@@ -576,6 +584,11 @@ class _Loop:
                 f"(train.batch_indices(seed={cfg.seed}, step={start}, ...)).{saved}")
 
     @property
+    def train_time(self) -> float:
+        """Loop seconds of this call plus those recorded by the calls it resumed."""
+        return self.earlier_time + time.perf_counter() - self.start
+
+    @property
     def last_ckpt(self) -> int | None:
         return self.ckpts.last_saved if self.ckpts is not None else None
 
@@ -586,7 +599,7 @@ class _Loop:
     def _save(self, step, state):
         if self.ckpts is not None:
             self.ckpts.save(step, state, {"run": self.run_id, "history": self.history,
-                                          "guard": self.guard})
+                                          "guard": self.guard, "train_time_s": self.train_time})
 
 
 def _json_number(value):

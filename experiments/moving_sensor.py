@@ -3,14 +3,15 @@ warp of the hidden state (GRU3_VO vs GRU3_no_VO) on Dataset 1 (static objects) a
 (static and dynamic objects). Reproduces Fig 5.12 / 5.15 (right: F1 mean +-1 std per time step,
 inputs blanked after step 10) and Fig 5.13 / 5.16 (qualitative TP/FP/FN sequences).
 
-    python -m experiments.moving_sensor            # 'quick' preset (~45 min on 2 CPU cores)
+    python -m experiments.moving_sensor            # 'quick' preset (about 25 min on 2 CPU cores)
     python -m experiments.moving_sensor smoke      # seconds; used by the tests
     python -m experiments.moving_sensor paper      # thesis scale (GPU advised)
     python -m experiments.moving_sensor quick --steps 800 --runs 2   # override any field
 
-Writes results/moving_sensor/<preset>/metrics.json (SPEC section 7; curves
-`dataset{1,2}/GRU3_{VO,no_VO}`) and the figures beside it. Training is resumable: rerunning the
-same command continues from the orbax checkpoints under `checkpoints/moving_sensor/<preset>/`.
+Writes results/moving_sensor/<preset>/metrics.json (docs/results_format.md; curves
+`dataset{1,2}/GRU3_{VO,no_VO}` and the model-free baselines `dataset{1,2}/last_observed{,_warped}`)
+and the figures beside it. Training is resumable: rerunning the same command continues from the
+orbax checkpoints under `checkpoints/moving_sensor/<preset>/`.
 """
 from __future__ import annotations
 
@@ -21,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dtrack import filter as dt
 from dtrack import metrics
+from dtrack import filter as dt
 from dtrack.configs import with_features
 from experiments import figures, results, tracking
 from sims import moving_sensor as ms
@@ -89,20 +90,29 @@ PRESETS = {
     "quick": ("Default, minutes on 2 CPU cores: GRU3 with 8 maps and 5x5 kernels, Adam.",
               Config(preset="quick", n_train=400, n_val=40, n_test=100, features=8, kernel=5,
                      steps=700, batch_size=4, optimizer="adam", learning_rate=3e-3,
-                     grad_clip=1.0, eval_every=100, patience=4, ckpt_every=100)),
+                     grad_clip=1.0, eval_every=100, patience=4, ckpt_every=100, jobs=2)),
     "paper": ("Thesis scale: 800/200 sequences, GRU3 16 maps 7x7, Adagrad 0.01, batch 1, "
               "five runs per model.",
               Config(preset="paper", runs=5)),
 }
 
 
-def tracker_config(cfg: Config, name: str) -> dt.TrackerConfig:
-    base = dt.build(name, grid_shape=(45, 45), cell_size=1.0)
+BASELINES = ("last_observed", "last_observed_warped")
+
+
+def sim_config(cfg: Config, dataset: int) -> ms.MovingSensorConfig:
+    return ms.MovingSensorConfig(dataset=dataset, seq_len=cfg.seq_len)
+
+
+def tracker_config(cfg: Config, name: str, dataset: int) -> dt.TrackerConfig:
+    """Tracker `name` on the simulator's grid, with the preset's maps and kernel size."""
+    grid = sim_config(cfg, dataset).grid
+    base = dt.build(name, grid_shape=grid.shape, cell_size=grid.cell_size)
     return with_features(base, cfg.features, cfg.kernel)
 
 
 def make_datasets(cfg: Config, dataset: int) -> dict[str, dict]:
-    sim_cfg = ms.MovingSensorConfig(dataset=dataset, seq_len=cfg.seq_len)
+    sim_cfg = sim_config(cfg, dataset)
     params = ms.MovingSensorParams()
     sample = lambda keys: ms.sample_batch(keys, sim_cfg, params)
     chunk = min(64, max(cfg.n_train, cfg.n_val, cfg.n_test))  # one shape: one compilation
@@ -119,30 +129,50 @@ def evaluate(cfg: Config, tcfg: dt.TrackerConfig, params: dict, test: dict):
     return prob, f1
 
 
+def checkpoint_base(cfg: Config, dataset: int, model: str) -> pathlib.Path:
+    return pathlib.Path(cfg.ckpt_root) / EXPERIMENT / cfg.preset / f"dataset{dataset}_{model}"
+
+
+def train_model(cfg: Config, dataset: int, model: str, data: dict | None = None):
+    """Train (or restore from its checkpoints) `model` on `dataset`: best params, run table."""
+    data = make_datasets(cfg, dataset) if data is None else data
+    return tracking.train_and_select(cfg, tracker_config(cfg, model, dataset), data,
+                                     cfg.shown_mask, checkpoint_base(cfg, dataset, model),
+                                     label=f"dataset{dataset} {model}")
+
+
+def _train_only(cfg: Config, dataset: int, model: str) -> None:
+    train_model(cfg, dataset, model)
+
+
 def main(cfg: Config) -> dict:
     t0 = time.perf_counter()
     out = cfg.out_dir
     out.mkdir(parents=True, exist_ok=True)
     blanked = ~cfg.shown_mask
     curves, tables, runs_table = {}, {"blanked_mean_f1": {}, "shown_mean_f1": {}}, {}
+    tracking.run_parallel(_train_only, [(cfg, d, m) for d in cfg.datasets for m in cfg.models],
+                          cfg.jobs)
     for dataset in cfg.datasets:
         data = make_datasets(cfg, dataset)
         name = f"dataset{dataset}"
         probs = {}
         for model in cfg.models:
-            tcfg = tracker_config(cfg, model)
-            params, runs = tracking.train_and_select(
-                cfg, tcfg, data, cfg.shown_mask,
-                pathlib.Path(cfg.ckpt_root) / EXPERIMENT / cfg.preset / f"{name}_{model}")
-            prob, f1 = evaluate(cfg, tcfg, params, data["test"])
-            probs[model] = prob
+            params, runs = train_model(cfg, dataset, model, data)
+            probs[model] = evaluate(cfg, tracker_config(cfg, model, dataset), params,
+                                    data["test"])[0]
+            runs_table[f"{name}/{model}"] = {"params": dt.count_params(params), "runs": runs}
+        grid = sim_config(cfg, dataset).grid
+        memories = tracking.memory_baselines(data["test"], cfg.shown_mask, grid.cell_size,
+                                             grid.centre)
+        for model, prob in {**probs, **memories}.items():
+            f1 = tracking.f1_per_frame(prob, data["test"])
             mean, std = metrics.f1_curve(f1)
             curves[f"{name}/{model}"] = results.curve(mean, std, blanked)
             tables["blanked_mean_f1"].setdefault(name, {})[model] = float(f1[:, blanked].mean())
             tables["shown_mean_f1"].setdefault(name, {})[model] = float(f1[:, ~blanked].mean())
-            runs_table[f"{name}/{model}"] = {"params": dt.count_params(params), "runs": runs}
         figures.plot_f1_curves(out / f"f1_{name}.png",
-                               {m: curves[f"{name}/{m}"] for m in cfg.models},
+                               {m: curves[f"{name}/{m}"] for m in (*cfg.models, *BASELINES)},
                                f"{name}: F1 on test sequences (mean \u00b11 std, "
                                f"{cfg.n_test} seq.)")
         figures.plot_example_sequences(out, data["test"], probs, name, cfg.shown_mask,

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import jax
 import numpy as np
 
-from dtrack import baselines, bundle, metrics, recording
+from dtrack import bundle, metrics, recording
 from dtrack import filter as dt
 from dtrack.configs import with_features
 from experiments import figures, results, tracking
@@ -178,12 +178,7 @@ def split(cfg: Config, rec: recording.Recording) -> dict[str, dict]:
 
 
 def baseline_probs(cfg: Config, test: dict) -> dict[str, np.ndarray]:
-    obs = tracking.observations(test, cfg.shown_mask)
-    return {"last_observed": np.stack([baselines.last_observed(o) for o in obs]),
-            "last_observed_warped": np.stack([
-                baselines.last_observed_warped(o, e, cell_size=cfg.cell_size,
-                                               sensor_cell=cfg.sensor_cell)
-                for o, e in zip(obs, test["ego"])])}
+    return tracking.memory_baselines(test, cfg.shown_mask, cfg.cell_size, cfg.sensor_cell)
 
 
 def interval_table(f1: np.ndarray, blanked: np.ndarray) -> dict:

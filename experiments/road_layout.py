@@ -4,7 +4,7 @@ fresh sequences of the training layouts. Reproduces Fig 6.15/6.16 (F1 mean +-1 s
 shown / 17 blanked), the Static Biases overfitting of Fig 6.18 (test versus train layouts) and
 qualitative TP/FP/FN sequences over the layout (Fig 6.10, 6.11).
 
-    python -m experiments.road_layout            # 'quick' preset (52 min measured, cores shared)
+    python -m experiments.road_layout            # 'quick' preset (about 75 min on 2 CPU cores)
     python -m experiments.road_layout smoke      # seconds; used by the tests
     python -m experiments.road_layout paper      # thesis scale (GPU advised)
     python -m experiments.road_layout quick --steps 400 --runs 3   # override any field
@@ -13,15 +13,17 @@ qualitative TP/FP/FN sequences over the layout (Fig 6.10, 6.11).
 sequences (one 3 shown / 17 blanked period, the span the thesis plots) instead of 40 (two
 periods), 408 / 128 train / test sequences instead of 2040 / 400, Adam 5e-3 with batch 1 for 1000
 steps instead of Adagrad 0.01 with batch 1 to convergence. Models, grid, simulator and schedule
-are the thesis's.
+are the thesis's. Both layout sources (RoadLayouts and the Helsinki OSM stand-in) and all four
+models run in one command, two models at a time (`--jobs`).
 
-Writes results/road_layout/<preset>/metrics.json (SPEC section 7; curves
-`roadlayouts_{test,train}/<model>`, tables `blanked_mean_f1`, `epochs_to_converge`) and the
-figures beside it. Training resumes from the orbax checkpoints under
+Writes results/road_layout/<preset>/metrics.json (docs/results_format.md; curves
+`{roadlayouts,osm}_{test,train}/<model>`, tables `blanked_mean_f1`, `epochs_to_converge`) and
+the figures beside it. Training resumes from the orbax checkpoints under
 `checkpoints/road_layout/<preset>/`.
 """
 from __future__ import annotations
 
+import functools
 import json
 import pathlib
 import time
@@ -138,12 +140,12 @@ PRESETS = {
                      osm_n_train_eval=4, osm_layers=1, features=2, kernel=3, steps=2,
                      batch_size=2, eval_every=2, ckpt_every=2, examples=("test_0",),
                      progress=False)),
-    "quick": ("Default, 52 min measured on 2 shared CPU cores (RoadLayouts; add OSM with "
-              "--layouts osm): one run per model, 20-frame sequences, Adam, 1000 steps.",
-              Config(preset="quick", layouts=("roadlayouts",), runs=1, n_train=408, n_val=34,
+    "quick": ("Default, about 75 min on 2 CPU cores: RoadLayouts and OSM, one run per model, "
+              "20-frame sequences, Adam, 1000 steps, two models at a time.",
+              Config(preset="quick", runs=1, n_train=408, n_val=34,
                      n_test=128, n_train_eval=102, seq_len=20, steps=1000, batch_size=1,
                      optimizer="adam", learning_rate=5e-3, grad_clip=1.0, eval_every=100,
-                     patience=4, ckpt_every=100, **_QUICK_OSM)),
+                     patience=4, ckpt_every=100, jobs=2, **_QUICK_OSM)),
     "paper": ("Thesis scale: 2040/400 RoadLayouts and 6684/1671 OSM sequences of 40 frames, "
               "3 runs, Adagrad 0.01, batch 1.",
               Config(preset="paper")),
@@ -219,19 +221,38 @@ def make_datasets(cfg: Config, lay: Layouts, chunk: int = 32) -> dict[str, dict]
     return {**parts, "test": split("test", c["test"])}
 
 
+@functools.lru_cache(maxsize=1)
+def layout_data(cfg: Config, name: str) -> tuple[Layouts, dict[str, dict]]:
+    """The layout source `name` and its datasets (cached: a worker process trains several
+    models on them)."""
+    lay = layouts_of(cfg, name)
+    return lay, make_datasets(cfg, lay)
+
+
+def train_model(cfg: Config, name: str, model: str):
+    """Train (or restore from its checkpoints) `model` on layout source `name`: best params,
+    run table."""
+    lay, data = layout_data(cfg, name)
+    return tracking.train_and_select(
+        cfg, tracker_config(cfg, model, lay), data, lay.shown,
+        pathlib.Path(cfg.ckpt_root) / EXPERIMENT / cfg.preset / f"{name}_{model}", keep=lay.keep,
+        label=f"{name} {model}")
+
+
+def _train_only(cfg: Config, name: str, model: str) -> None:
+    train_model(cfg, name, model)
+
+
 def run_layouts(cfg: Config, name: str, out: pathlib.Path) -> dict:
     """Train and score every model on one layout source; curves, tables, training summaries."""
-    lay = layouts_of(cfg, name)
-    data = make_datasets(cfg, lay)
+    lay, data = layout_data(cfg, name)
     blanked = ~lay.shown
     res = {"curves": {}, "tables": {k: {} for k in ("blanked_mean_f1", "shown_mean_f1",
                                                    "epochs_to_converge")}, "training": {}}
     probs = {}
     for model in cfg.models:
         tcfg = tracker_config(cfg, model, lay)
-        params, runs = tracking.train_and_select(
-            cfg, tcfg, data, lay.shown,
-            pathlib.Path(cfg.ckpt_root) / EXPERIMENT / cfg.preset / f"{name}_{model}", keep=lay.keep)
+        params, runs = train_model(cfg, name, model)
         res["training"][f"{name}/{model}"] = {"params": dt.count_params(params), "runs": runs}
         res["tables"]["epochs_to_converge"].setdefault(name, {})[model] = float(
             np.mean([r["epochs_to_converge"] for r in runs]))
@@ -258,54 +279,30 @@ def run_layouts(cfg: Config, name: str, out: pathlib.Path) -> dict:
     return res
 
 
-def _merge(old: dict, new: dict) -> dict:
-    for key, value in new.items():
-        if isinstance(value, dict) and isinstance(old.get(key), dict):
-            old[key] = _merge(old[key], value)
-        else:
-            old[key] = value
-    return old
-
-
 def main(cfg: Config) -> dict:
-    """Runs every layout source of `cfg.layouts`. Results of a preset accumulate: running one
-    source keeps the other's curves already in metrics.json (their commands stay listed)."""
+    """Trains every model on every layout source of `cfg.layouts` (`cfg.jobs` at a time), then
+    scores them: one metrics.json for the whole study."""
     t0 = time.perf_counter()
     out = cfg.out_dir
     out.mkdir(parents=True, exist_ok=True)
+    tracking.run_parallel(_train_only, [(cfg, n, m) for n in cfg.layouts for m in cfg.models],
+                          cfg.jobs)
     res = {"curves": {}, "tables": {}, "training": {}}
     for name in cfg.layouts:
-        res = _merge(res, run_layouts(cfg, name, out))
-    path = out / "metrics.json"
-    previous = json.loads(path.read_text()) if path.exists() else {}
-    kept = [n for n in ("roadlayouts", "osm") if n not in cfg.layouts
-            and any(k.startswith(f"{n}_") for k in previous.get("curves", {}))]
-    runtime = time.perf_counter() - t0
-    commands = {n: results.command_line() for n in cfg.layouts}
-    runtimes = {n: runtime for n in cfg.layouts}
-    if kept:
-        old = {k: v for k, v in previous.get("curves", {}).items()
-               if k.split("_")[0] in kept}
-        res["curves"] = {**old, **res["curves"]}
-        res["tables"] = _merge({k: {kk: vv for kk, vv in v.items() if kk.split("_")[0] in kept}
-                                for k, v in previous.get("tables", {}).items()}, res["tables"])
-        res["training"] = {**{k: v for k, v in previous.get("training", {}).items()
-                              if k.split("/")[0] in kept}, **res["training"]}
-        commands = {**{n: previous["commands"][n] for n in kept
-                       if n in previous.get("commands", {})}, **commands}
-        runtimes = {**{n: previous["runtimes_s"][n] for n in kept
-                       if n in previous.get("runtimes_s", {})}, **runtimes}
+        part = run_layouts(cfg, name, out)
+        res["curves"].update(part["curves"])
+        res["training"].update(part["training"])
+        for table, rows in part["tables"].items():
+            res["tables"].setdefault(table, {}).update(rows)
     seeds = [cfg.data_seed, *range(cfg.init_seed, cfg.init_seed + cfg.runs)]
-    extra = {"training": res["training"], "commands": commands, "runtimes_s": runtimes,
+    extra = {"training": res["training"],
              "f1_convention": "per frame, visible cells, vs observed occupancy; frames without "
              "occupied cells score 0"}
     if "osm" in cfg.layouts:
         from sims import osm
         extra["osm_network"] = osm.build(osm.OsmConfig(seq_len=cfg.seq_len)).stats
-    elif "osm_network" in previous:
-        extra["osm_network"] = previous["osm_network"]
     path = results.write_metrics(out, experiment=EXPERIMENT, preset=cfg.preset, seeds=seeds,
-                                 runtime_s=sum(runtimes.values()), curves=res["curves"],
+                                 runtime_s=time.perf_counter() - t0, curves=res["curves"],
                                  tables=res["tables"], config=cfg, extra=extra)
     print(json.dumps(res["tables"], indent=1))
     print(f"metrics: {path}\nfigures: {sorted(str(p) for p in out.glob('*.png'))}")

@@ -361,10 +361,8 @@ def moving_sensor_semantics(cfg: Config) -> tuple[np.ndarray, dict]:
     `(N, T)` of DYNAMIC on visible, predicted-occupied test cells."""
     ms = cfg.ms
     data = moving_sensor.make_datasets(ms, 2)
-    tcfg = moving_sensor.tracker_config(ms, "GRU3_VO")
-    tracker, _ = tracking.train_and_select(
-        ms, tcfg, data, ms.shown_mask,
-        pathlib.Path(cfg.ckpt_root) / moving_sensor.EXPERIMENT / ms.preset / "dataset2_GRU3_VO")
+    tcfg = moving_sensor.tracker_config(ms, "GRU3_VO", 2)
+    tracker, _ = moving_sensor.train_model(ms, 2, "GRU3_VO", data)
     sizes = {"train": cfg.ms_n_train, "val": cfg.ms_n_val, "test": cfg.ms_n_test}
     splits = {s: {**subset(data[s], n), "labels": data[s]["dynamic"][:n].astype(np.int32)}
               for s, n in sizes.items()}

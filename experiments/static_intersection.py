@@ -1,49 +1,25 @@
 """Chapter 4 architecture study: the twelve trackers of Fig 4.8 trained self-supervised on the
-static-laser junction of `sims.intersection`, beside the two classical baselines (the model-free
+static-laser junction of `sims.intersection`, beside two classical baselines (the model-free
 tracking pipeline, tuned on training sequences only, and the last observed state). Reproduces
-Fig 4.8 (a, b, c: F1 mean +-1 std over the 10 blanked steps = 1.25 s, parameter counts and
-training steps in the legends), Fig 4.9 (the output with no input at all: the learned static
-map) and a TP/FP/FN sequence.
+Fig 4.8 (a, b, c: F1 mean +-1 std over the 10 blanked steps = 1.25 s), Fig 4.9 (the output with
+no input: the learned static map) and a TP/FP/FN sequence.
 
-    python -m experiments.static_intersection            # 'quick' (about an hour on 2 CPU cores)
+    python -m experiments.static_intersection            # 'quick' (about 45 min on 2 CPU cores)
     python -m experiments.static_intersection smoke      # seconds; used by the tests
     python -m experiments.static_intersection paper      # thesis scale (GPU advised)
-    python -m experiments.static_intersection converged --models RNN16_encoder GRU3DilConvBias_48
-    python -m experiments.static_intersection quick --models RNN16_encoder GRU3DilConv_16
+    python -m experiments.static_intersection converged --models RNN16_encoder GRU3DilConv_16
 
-`quick` is NOT the thesis grid: 50 x 50 cells of 0.4 m (the same 20 x 20 m area at half the
-resolution), 20-frame sequences (one 10 shown / 10 blanked period), 300 training sequences and a
-few hundred Adam steps (Adagrad 0.01 at batch 1 learns far too slowly for a 2-core budget); the 16
-and 48 map counts, kernels and dilations of every named model are kept. `paper` is the thesis
-setting: 100 x 100 at 0.2 m, 40 frames (10/10 twice), 780 training sequences (65 min at 8 Hz),
-75 test sequences (10 min), Adagrad 0.01, batch 1, early stopping on the validation loss.
+`quick` is not the thesis grid: 50 x 50 cells of 0.4 m (the same 20 x 20 m area), 20-frame
+sequences (one 10 shown / 10 blanked period), 300 training sequences, Adam, 200 steps per GRU and
+up to 1500 per sigmoid RNN (they learn to copy their input several times more slowly), two
+models at a time (`--jobs`). `converged` trains every model up to 1500 steps with patience 6;
+`long` does so on the ideal junction (`--ideal-junction`). Costs and deviations:
+docs/chapter4.md.
 
-Cost of one quick training step (batch 2, 50 x 50, 20 frames, forward + backward), measured on
-the 2 CPU cores while one or two other training jobs shared them, in seconds: RNN16_encoder 0.20,
-RNN48_encoder 1.71, RNN48 1.49, RNN48_split 0.68, GRU3_16_ker3 0.66, GRU3_16_ker5 1.09,
-GRU3_16_ker7 1.83, GRU3DilConv_16 0.65, GRU3DilConv_16_A 0.99, GRU3DilConvBias_16 0.79,
-GRU3DilConv_48 0.74, GRU3DilConvBias_48 0.84; hence 200 steps per GRU (all twelve models'
-first 200 steps took 27 min on one core for 9 of them and 8 min on the other for 3). 200 steps
-converge no model, and the sigmoid RNNs (RNNS) have not yet learnt to copy the frames they are
-shown, so quick gives them `rnn_steps=1500` with `rnn_patience=6`: `converged`'s budget, on the
-same trajectory (see docs/design.md). A fresh quick run is therefore about an hour on 2 CPU cores
-(the RNNs' 1500 steps took 57 min on one core); `--rnn-steps 200` with a new `--ckpt-root` gives
-the 35-minute run of 200 steps per model (a new root, because a checkpoint past a budget is
-refused rather than reported as the shorter run).
-`converged` is `quick` trained on, up to 1500 steps, until the validation loss has not improved
-for 6 evaluations (300 steps); it shares quick's data and trajectory, so it can start from
-quick's step-200 checkpoints copied into `checkpoints/static_intersection/converged/` (and
-quick's RNNs can restore converged's).
-`long` is the same on the ideal junction (`--ideal-junction`: one size per class, no runners or
-slow cyclists, an ideal laser) with quick's patience of 3, the setting its committed results were
-trained on before the junction gained those; it can start from the step-200 checkpoints of
-`quick --ideal-junction` copied into `checkpoints/static_intersection/long/`.
-
-Writes results/static_intersection/<preset>/metrics.json (SPEC section 7; curves
+Writes results/static_intersection/<preset>/metrics.json (docs/results_format.md; curves
 `intersection/<model>`, `intersection/model_free_tracker`, `intersection/last_observed`) and the
 figures beside it. Training resumes from the orbax checkpoints under
-`checkpoints/static_intersection/<preset>/`; `trained_tracker` restores them for the semantics
-experiment.
+`checkpoints/static_intersection/<preset>/`.
 """
 from __future__ import annotations
 
@@ -190,7 +166,7 @@ class Config(tracking.TrainingFields):
 _QUICK = Config(preset="quick", grid_size=50, cell_size=0.4, n_train=300, n_val=16, n_test=100,
                 seq_len=20, steps=200, batch_size=2, optimizer="adam", learning_rate=3e-3,
                 grad_clip=1.0, eval_every=50, patience=3, ckpt_every=50, n_tune=40,
-                rnn_steps=1500, rnn_patience=6)
+                rnn_steps=1500, rnn_patience=6, jobs=2)
 PRESETS = {
     "smoke": ("Seconds: a 24 x 24 grid of 0.8 m, 8-frame sequences, two models, a few steps.",
               Config(preset="smoke", models=("RNN16_encoder", "GRU3DilConvBias_16"),
@@ -283,6 +259,10 @@ def trained_tracker(cfg: Config, name: str) -> tuple[dt.TrackerConfig, dict, lis
     return tcfg, params, runs
 
 
+def _train_only(cfg: Config, name: str) -> None:
+    trained_tracker(cfg, name)
+
+
 # ----------------------------------------------------------------------------- evaluation
 def tune_model_free(cfg: Config, train_data: dict) -> tuple[baselines.TrackerParams, dict]:
     """Pick the model-free tracker's parameters by blanked-step F1 on `n_tune` TRAINING
@@ -342,6 +322,8 @@ def main(cfg: Config) -> dict:
     tables = {"blanked_mean_f1": {}, "shown_mean_f1": {}, "params": {}, "epochs_to_converge": {},
               "steps_run": {}, "train_wall_s": {}, "timing_ms": {}, "f1_by_horizon": {}}
     training, trained = {}, {}
+    order = sorted(cfg.models, key=lambda m: m not in RNNS)  # the longest runs first
+    tracking.run_parallel(_train_only, [(cfg, name) for name in order], cfg.jobs)
     for name in cfg.models:
         tcfg, params, runs = trained_tracker(cfg, name)
         trained[name] = (tcfg, params)

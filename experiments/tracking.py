@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dtrack import filter as dt
-from dtrack import metrics, train
+from dtrack import baselines, metrics, train
 from dtrack.bundle import config_to_json
 
 UINT8_FIELDS = ("visibility", "occupancy", "unoccluded", "dynamic", "layout")
@@ -116,11 +116,15 @@ class TrainingFields(OptimiserFields):
     """Seed of the simulated datasets (train/val/test keys never overlap)."""
     init_seed: int = 0
     """Run r initialises with key(init_seed + r) and shuffles with seed init_seed + r."""
+    jobs: int = 1
+    """Models trained at once, each in its own process of one XLA thread (one per core is the
+    fastest); results agree with `--jobs 1` to float rounding, not bit for bit."""
 
     def __post_init__(self):
         super().__post_init__()
-        if self.runs < 1:
-            raise ValueError(f"--runs must be >= 1, got {self.runs}")
+        for name in ("runs", "jobs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{flag(name)} must be >= 1, got {getattr(self, name)}")
         for name in ("data_seed", "init_seed"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{flag(name)} must be >= 0, got {getattr(self, name)}")
@@ -181,6 +185,18 @@ def observations(data: dict, shown: np.ndarray) -> np.ndarray:
     return obs * shown[None, :, None, None, None]
 
 
+def memory_baselines(data: dict, shown: np.ndarray, cell_size: float,
+                     sensor_cell: tuple[float, float]) -> dict[str, np.ndarray]:
+    """Occupancy `(N, T, H, W)` of the two model-free memories on every sequence of `data`:
+    `last_observed` (each cell's last observation, in grid cells) and `last_observed_warped`
+    (the same memory kept in the current frame by the ego-motion)."""
+    obs = observations(data, shown)
+    return {"last_observed": np.stack([baselines.last_observed(o) for o in obs]),
+            "last_observed_warped": np.stack([
+                baselines.last_observed_warped(o, e, cell_size=cell_size, sensor_cell=sensor_cell)
+                for o, e in zip(obs, data["ego"])])}
+
+
 def schedule(seq_len: int, shown: int, blanked: int) -> np.ndarray:
     """Repeating show/blank schedule (thesis: 10 shown / 10 blanked); True where shown."""
     period = np.arange(seq_len) % (shown + blanked)
@@ -215,8 +231,8 @@ def fingerprint(tcfg: dt.TrackerConfig, train_data: dict, val_data: dict, shown:
 def train_tracker(cfg: dt.TrackerConfig, init_key: jax.Array, train_data: dict, val_data: dict,
                   shown: np.ndarray, train_cfg: train.TrainConfig,
                   ckpt_dir: pathlib.Path | None, progress: bool = True,
-                  keep: np.ndarray | None = None, data_seed: int | None = None
-                  ) -> train.FitResult:
+                  keep: np.ndarray | None = None, data_seed: int | None = None,
+                  desc: str = "fit") -> train.FitResult:
     """Self-supervised training of `cfg` (loss on visible cells, blanked inputs), resumable;
     the checkpoints carry `fingerprint(...)` of the run. An empty `val_data` (no sequences)
     trains without validation."""
@@ -232,12 +248,12 @@ def train_tracker(cfg: dt.TrackerConfig, init_key: jax.Array, train_data: dict, 
 
     n_val = len(val_data["ego"]) if "ego" in val_data else 0  # materialise() of no keys is {}
     return train.fit(params, loss_fn, make_batch, len(train_data["ego"]), n_val, train_cfg,
-                     ckpt_dir=ckpt_dir, progress=progress,
+                     ckpt_dir=ckpt_dir, progress=progress, desc=desc,
                      fingerprint=fingerprint(cfg, train_data, val_data, shown, keep, data_seed))
 
 
 def train_and_select(cfg, tcfg: dt.TrackerConfig, data: dict, shown: np.ndarray,
-                     ckpt_base: pathlib.Path, keep: np.ndarray | None = None):
+                     ckpt_base: pathlib.Path, keep: np.ndarray | None = None, label: str = ""):
     """Train `cfg.runs` initialisations of `tcfg` (run r: key `cfg.init_seed + r`, checkpoints in
     `ckpt_base`_run<r>); return the params of the best validation loss and a summary of every run
     (steps and epochs to the best validation loss = convergence).
@@ -252,14 +268,41 @@ def train_and_select(cfg, tcfg: dt.TrackerConfig, data: dict, shown: np.ndarray,
         fit = train_tracker(tcfg, jax.random.key(cfg.init_seed + run), data["train"],
                             data["val"], shown, cfg.train_config(run), ckpt,
                             progress=cfg.progress, keep=keep,
-                            data_seed=getattr(cfg, "data_seed", None))
+                            data_seed=getattr(cfg, "data_seed", None),
+                            desc=f"{label or tcfg.name} run {run}")
         summaries.append({"run": run, "best_val_loss": fit.best_val, "best_step": fit.best_step,
                           "epochs_to_converge": fit.best_step * cfg.batch_size / n_train,
                           "steps_run": fit.steps_run, "stopped_early": fit.stopped_early,
-                          "train_wall_s": fit.wall_time, "resumed_from_step": fit.resumed_from})
+                          "train_wall_s": fit.train_time, "resumed_from_step": fit.resumed_from})
         if best is None or (fit.best_val or np.inf) < (best.best_val or np.inf):
             best = fit
     return best.params, summaries
+
+
+def run_parallel(fn: Callable, tasks: list[tuple], jobs: int) -> list:
+    """`[fn(*task) for task in tasks]`, in up to `jobs` fresh processes of one XLA thread each
+    when `jobs > 1` (`fn` must be a module-level function and its arguments picklable).
+
+    The training experiments pass a function that trains one model into its checkpoint folder:
+    the main process then restores the finished runs instead of training them. A single XLA
+    thread per process runs a small convolutional network about as fast as two, so `jobs`
+    processes on `jobs` cores train `jobs` models at once."""
+    if jobs <= 1 or len(tasks) <= 1:
+        return [fn(*task) for task in tasks]
+    import concurrent.futures
+    import multiprocessing
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    os.environ["XLA_FLAGS"] = (f"{flags} --xla_cpu_multi_thread_eigen=false "
+                               "intra_op_parallelism_threads=1").strip()
+    try:
+        with concurrent.futures.ProcessPoolExecutor(
+                min(jobs, len(tasks)), mp_context=multiprocessing.get_context("spawn")) as pool:
+            return list(pool.map(fn, *zip(*tasks)))
+    finally:
+        os.environ["XLA_FLAGS"] = flags
+        if not flags:
+            del os.environ["XLA_FLAGS"]
 
 
 def predict_logits(cfg: dt.TrackerConfig, params: dict, data: dict, shown: np.ndarray,

@@ -1,29 +1,14 @@
-"""A 2D laser range finder: analytic ray tracing of circles and segments, and rasterisation of a
-scan into visibility / occupancy grids (the network input of docs/conventions.md).
+"""A 2D laser range finder: analytic ray tracing of circles and segments, a real scanner's
+artefacts, and the unoccluded ground truth (the network input of docs/conventions.md).
 
 Everything here works in the sensor frame (origin at the sensor, X forward, Y right). A scene is a
 fixed-size set of circles plus a fixed-size set of line segments (polygon edges, e.g. buildings),
 each with a valid mask, so the same compiled code serves any number of objects up to the maximum.
 
-Rasterisation is cell-centric and uses gathers only. For a cell with centre `c`, `d = |c|` and
-bearing `atan2(c_y, c_x)`, let `k` be the nearest beam (static: it depends on the grid alone),
-`r = ranges[k]` and `e = r * (cos b_k, sin b_k)` the beam's end point. Then
-
-- the cell is **occupied** iff `e` lies inside the closed cell square, `r < max_range` and the
-  bearing is inside the field of view;
-- the cell is **visible** iff it is occupied, or `d < r` (its centre lies in front of the return
-  on its own beam, i.e. the beam traversed it), or it is the sensor cell;
-- everything else (behind a return, outside the field of view, beyond max range) is unobserved.
-
-Notes on the rule. Only the cell's own nearest beam is consulted, so each cell is decided by the
-ray through (within half a beam step of) its centre; with 0.25 deg beams that ray passes within
-`d * 0.0022` of the centre, so a return lands in a cell exactly when it lands in the cell square
-along the line of sight through the centre. Near the sensor (`d ~ 0`) the bearing is ill-defined,
-hence the sensor cell (the cell whose square contains the origin) is forced visible and free. A
-surface seen at grazing incidence can leave a cell with its centre just in front of the surface
-marked free while its neighbour along the beam holds the return; the unoccluded ground truth uses
-cell centres too, so the two stay consistent: an occupied cell is inside or at the boundary
-(one cell) of an object.
+Scans become grids through `dtrack.scan.rasterise`, the rule a robot's own scans go through
+(every return occupies the cell that holds its end point; cells in front of it on its beam are
+free; cells behind it unobserved). The simulators read a miss as `max_range`; `rasterise` here
+turns it into REP-117's `+inf` and keeps cells at or beyond `max_range` unobserved.
 """
 
 from __future__ import annotations
@@ -36,9 +21,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from dtrack import scan as dscan
 from sims.geometry import GridConfig, cell_centres
 
 _EPS = 1e-9
+_RANGE_BOUND = 1e4  # metres, above every simulated max_range
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,6 +52,12 @@ class LidarConfig:
     def angles(self) -> np.ndarray:
         """Beam bearings `(n_beams,)` in radians (0 ahead, positive to the right)."""
         return (self.first_rad + self.step_rad * np.arange(self.n_beams)).astype(np.float32)
+
+    @property
+    def scan_config(self) -> dscan.ScanConfig:
+        """The same beams as a `dtrack.scan.ScanConfig`. Its `range_max` is a bound above any
+        simulated return; a simulator's own (traced) `max_range` is applied by `rasterise`."""
+        return dscan.ScanConfig(self.n_beams, self.first_rad, self.step_rad, 0.0, _RANGE_BOUND)
 
 
 @struct.dataclass
@@ -194,34 +187,21 @@ def imperfect(key, ranges, drop_prob, max_range, range_noise=0.0, p_mixed=0.0, e
     return out.astype(jnp.float32)
 
 
-def _cell_beams(cfg: LidarConfig, grid: GridConfig):
-    """Static per-cell lookups: nearest beam `(H, W)` int32, in-FOV, centre distance, sensor cell."""
-    xy = cell_centres(grid)
-    dist = np.hypot(xy[..., 0], xy[..., 1])
-    bearing = np.arctan2(xy[..., 1], xy[..., 0])
-    k = np.round((bearing - cfg.first_rad) / cfg.step_rad).astype(np.int64)
-    in_fov = (k >= 0) & (k < cfg.n_beams)
-    half = grid.cell_size / 2.0
-    sensor_cell = (np.abs(xy[..., 0]) <= half) & (np.abs(xy[..., 1]) <= half)
-    return np.clip(k, 0, cfg.n_beams - 1).astype(np.int32), in_fov, dist, sensor_cell, xy
-
-
 def rasterise(cfg: LidarConfig, grid: GridConfig, ranges, max_range):
-    """Scan -> `(visibility, occupancy)`, each `(H, W)` float32 in {0, 1}; see the module rule.
+    """Scan -> `(visibility, occupancy)`, each `(H, W)` float32 in {0, 1}, by
+    `dtrack.scan.rasterise`.
 
     Args:
-      ranges: (n_beams,) from `scan`.
-      max_range: returns at or beyond it are no-hits.
+      ranges: (n_beams,) from `scan` (a miss reads `max_range`).
+      max_range: returns at or beyond it are misses: the beam is free up to `max_range`, and
+        cells whose centre lies at or beyond it stay unobserved. May be traced.
     """
-    k, in_fov, dist, sensor_cell, xy = _cell_beams(cfg, grid)
-    r = ranges[k]  # (H, W) gather: the range of each cell's own beam
-    angles = cfg.angles[k]
-    end = r[..., None] * jnp.asarray(np.stack([np.cos(angles), np.sin(angles)], -1))
-    half = grid.cell_size / 2.0
-    in_cell = jnp.all(jnp.abs(end - xy) <= half, axis=-1)
-    occupied = in_cell & (r < max_range) & in_fov & ~sensor_cell
-    visible = occupied | ((dist < r) & in_fov) | sensor_cell
-    return visible.astype(jnp.float32), occupied.astype(jnp.float32)
+    ranges = jnp.asarray(ranges, jnp.float32)
+    visible, occupied = dscan.rasterise(cfg.scan_config, grid,
+                                        jnp.where(ranges < max_range, ranges, jnp.inf))
+    xy = cell_centres(grid)
+    beyond = jnp.asarray(np.hypot(xy[..., 0], xy[..., 1])) >= max_range
+    return jnp.where(beyond, occupied, visible), occupied
 
 
 class Unoccluded(NamedTuple):

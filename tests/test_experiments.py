@@ -18,8 +18,13 @@ def test_moving_sensor_smoke_writes_spec_results(tmp_path, smoke_ckpt_root):
                 "curves", "tables"):
         assert key in record
     assert record["experiment"] == "moving_sensor" and record["preset"] == "smoke"
-    names = {f"dataset{d}/{m}" for d in (1, 2) for m in ("GRU3_VO", "GRU3_no_VO")}
+    names = {f"dataset{d}/{m}" for d in (1, 2) for m in ("GRU3_VO", "GRU3_no_VO",
+                                                         *moving_sensor.BASELINES)}
     assert set(record["curves"]) == names
+    # Model-free and independent of training: in a static world (Dataset 1) the memory kept in
+    # the current frame by the ego-motion beats the memory that stays put while the sensor moves.
+    blanked = record["tables"]["blanked_mean_f1"]["dataset1"]
+    assert blanked["last_observed_warped"] > blanked["last_observed"] + 0.2
     for c in record["curves"].values():
         assert len(c["f1_mean"]) == len(c["f1_std"]) == len(c["blanked"]) == cfg.seq_len
         assert c["blanked"] == [t >= cfg.shown for t in range(cfg.seq_len)]

@@ -87,18 +87,26 @@ def test_moving_agents_cells_are_dynamic(batch):
     assert np.all(batch.dynamic[b, t, ij[b, t, n, 0], ij[b, t, n, 1]] == 1)
 
 
+def _dilate(target):
+    """One-cell (3 x 3) dilation over the last two axes."""
+    h, w = target.shape[-2:]
+    padded = np.pad(target, [(0, 0)] * (target.ndim - 2) + [(1, 1), (1, 1)])
+    return np.max([padded[..., i:i + h, j:j + w] for i in range(3) for j in range(3)], 0)
+
+
 def test_observed_returns_lie_on_objects(batch, ideal_batch):
     def rates(b):
         hits = b.occupied == 1
         free = (b.visible == 1) & ~hits
         assert hits.sum() > 1000
-        return (b.target[hits] == 1).mean(), (b.target[free] == 1).mean()
+        return (_dilate(b.target)[hits] == 1).mean(), (b.target[free] == 1).mean()
     on, through = rates(ideal_batch)
-    # An ideal laser: returns on objects, free space where there is none (a one-cell rim at most).
-    assert on >= 0.95 and through < 0.03
+    # An ideal laser: every return's cell is on an object or on its one-cell rim (a surface
+    # point's cell may have its centre just outside), free space where there is none.
+    assert on >= 0.99 and through < 0.03
     # The real one adds mixed returns in the air and dropouts that see "through" vehicles.
     on_real, through_real = rates(batch)
-    assert 0.88 <= on_real < on and through < through_real < 0.08
+    assert 0.95 <= on_real < on and through < through_real < 0.08
 
 
 def test_ideal_params_draw_no_artefacts_and_the_default_laser_does():
@@ -148,20 +156,18 @@ def test_some_pedestrians_run_and_some_cyclists_dawdle():
     assert cyc.min() < PARAMS.run_max  # a slow cyclist is no faster than a runner
 
 
-def test_no_visible_cell_behind_a_return(batch):
-    """Along every beam, visible cells end within one cell of the nearest return."""
+def test_nothing_visible_outside_the_field_of_view_and_the_shadows_are_unobserved(batch):
+    """The 270 deg fan leaves the back unobserved; returns cast shadows (the free/occupied rule
+    beam by beam is tested against a reference in tests/test_scan.py)."""
     xy = geometry.cell_centres(CFG.grid)
     lidar = CFG.lidar
     beam = np.round((np.arctan2(xy[..., 1], xy[..., 0]) - lidar.first_rad) / lidar.step_rad)
-    beam = np.clip(beam, -1, lidar.n_beams).astype(int) + 1  # 0 and n+1: outside the FOV
-    dist = np.hypot(xy[..., 0], xy[..., 1])
-    vis, occ = batch.visible.reshape(-1, *dist.shape), batch.occupied.reshape(-1, *dist.shape)
-    for v, o in zip(vis, occ):
-        first_hit = np.full(lidar.n_beams + 2, np.inf)
-        np.minimum.at(first_hit, beam[o == 1], dist[o == 1])
-        behind = dist > first_hit[beam] + 0.75 * CFG.cell_size
-        assert not np.any((v == 1) & behind)
-    assert np.all(vis[:, (beam == 0) | (beam == lidar.n_beams + 1)] == 0)
+    outside = (beam < 0) | (beam > lidar.n_beams - 1)
+    assert outside.sum() > 100
+    assert np.all(batch.visible[..., outside] == 0)
+    inside = ~outside & (np.hypot(xy[..., 0], xy[..., 1]) > 2 * CFG.cell_size)
+    unobserved = (batch.visible == 0)[..., inside].mean()
+    assert 0.02 < unobserved < 0.9
 
 
 def test_every_class_occurs_and_frame_zero_is_busy(batch):

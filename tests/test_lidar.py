@@ -47,7 +47,10 @@ def test_circle_straight_ahead_golden():
     xy = geometry.cell_centres(GRID)
     bearing, dist = np.arctan2(xy[..., 1], xy[..., 0]), np.hypot(xy[..., 0], xy[..., 1])
     cone = np.abs(bearing) <= np.arcsin(2.0 / 10.0) + np.deg2rad(0.25)
-    assert np.all(vis[~cone] == 1) and np.all(occ[~cone] == 0)
+    assert np.all(vis[~cone] == 1)
+    # Every occupied cell holds an end point, so its square touches the circle's boundary.
+    on_circle = np.abs(np.hypot(xy[..., 0] - 10.0, xy[..., 1]) - 2.0) <= np.sqrt(0.5) + 1e-6
+    assert np.all(on_circle[occ == 1])
     # Inside the cone, cells well past the circle are unobserved, cells well before it free.
     inner = np.abs(bearing) <= np.arcsin(2.0 / 10.0) - np.deg2rad(0.25)
     assert np.all(vis[inner & (dist > 12.5)] == 0)
@@ -133,11 +136,14 @@ def _dilate(mask):
     return np.max([padded[i:i + h, j:j + w] for i in range(3) for j in range(3)], axis=0)
 
 
-def test_sensor_cell_visible_and_free():
-    # Even a sensor blinded by an object around it sees its own cell as free.
+def test_sensor_cell_always_visible():
+    # A sensor inside an object reads 0 on every beam: its own cell holds every return and is
+    # the only cell it observes. With nothing around, its cell is visible and free.
     _, vis, occ = _raster(Scene.from_circles([[0.2, 0.0]], [1.0]))
+    assert vis[22, 22] == 1 and occ[22, 22] == 1
+    assert vis.sum() == 1 and occ.sum() == 1
+    _, vis, occ = _raster(Scene.from_circles([[20.0, 0.0]], [1.0]))
     assert vis[22, 22] == 1 and occ[22, 22] == 0
-    assert vis.sum() == 1
 
 
 def test_narrow_field_of_view_leaves_the_back_unobserved():

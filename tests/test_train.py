@@ -121,9 +121,13 @@ def test_checkpoint_round_trip(tmp_path):
 def test_resume_is_bit_identical(tmp_path):
     straight = train.fit(P0, loss_fn, make_data(), 64, 16, CFG, progress=False)
     half = dataclasses.replace(CFG, steps=30)  # not a checkpoint multiple: saved at the end
-    train.fit(P0, loss_fn, make_data(), 64, 16, half, ckpt_dir=tmp_path, progress=False)
+    first = train.fit(P0, loss_fn, make_data(), 64, 16, half, ckpt_dir=tmp_path, progress=False)
     resumed = train.fit(P0, loss_fn, make_data(), 64, 16, CFG, ckpt_dir=tmp_path, progress=False)
     assert resumed.resumed_from == 30 and resumed.traces["train_step"] == 1
+    # The training time counts both calls' loops: the first one's as saved with its checkpoint.
+    assert 0 < first.train_time <= first.wall_time
+    assert resumed.train_time > first.train_time * 0.999
+    assert resumed.train_time - first.train_time <= resumed.wall_time
     assert_trees_equal(straight.state, resumed.state)
     assert_trees_equal(straight.params, resumed.params)
     for key in straight.history:
