@@ -1,6 +1,6 @@
 """Training losses for occupancy filters: binary cross-entropy on logits, counted on visible cells.
 
-The thesis (2.2.5, SPEC section 1) trains self-supervised: the target at every step is the
+The thesis (2.2.5) trains self-supervised: the target at every step is the
 *observed* occupancy, which only says something about cells the sensor saw, so the loss is counted
 only where the visibility mask is 1 and normalised by the number of such cells.
 """

@@ -1,12 +1,12 @@
 """Speed of the tracker and its simulator, measured side by side in one run.
 
-    python -m experiments.benchmark_tracking            # 'quick': ~3-6 min on 2 CPU cores
-    python -m experiments.benchmark_tracking smoke      # seconds
+    python -m experiments.benchmark_tracking            # 'quick': ~25-40 min on 2 CPU cores
+    python -m experiments.benchmark_tracking smoke      # under a minute, no torch.compile
 
 Measures, for GRU3_VO at the `quick` (8 maps, 5x5) and `paper` (16 maps, 7x7) sizes of
 experiments.moving_sensor on the 45 x 45 grid:
   * one training step (value and gradient of the 20-frame sequence loss) of the scanned filter
-    as shipped (lax.scan + dtrack.conv custom VJP), against references measured in the same run:
+    as shipped (lax.scan + dtrack.conv custom VJPs), against references measured in the same run:
     the time loop fully unrolled with JAX's own convolution gradients (the fastest layout XLA:CPU
     has for them), the same unrolled loop with our conv, and lax.scan with JAX's own gradients
     (the design this package avoids);
@@ -14,22 +14,42 @@ experiments.moving_sensor on the 45 x 45 grid:
   * one training step of a frozen-tracker semantic head (experiments.semantics quick: a 7x7
     softmax head on GRU3DilConvBias_48's 144 stacked maps at 50 x 50, batch 2, 20 frames), with
     JAX's own convolution gradients as shipped against dtrack.conv.conv2d's custom VJP;
-  * simulator throughput (sequences / s, batches of 32).
+  * the weight gradient of a cell's convolution, split into convolutions of at most 16 output
+    maps as shipped against one convolution (table `weight_gradient`);
+  * simulator throughput (sequences / s, batches of 32);
+  * table `vs_pytorch`: one training step (forward, backward, Adam) on one thread of dtrack
+    against the same network in PyTorch eager and under torch.compile
+    (experiments.torch_reference), GRU3_VO (8 maps, 5x5, 45 x 45, warp) and GRU3DilConvBias_16
+    (100 x 100) at batch 1 and 4, 20 frames; each framework runs in its own subprocess pinned to
+    the same core, and the two alternate step by step; skipped with a message without torch;
+  * table `flop_floor`: the convolution FLOPs of a training step (3 x the forward's) over the
+    best rate of the network's own convolutions run alone on that core, as a fraction of the
+    measured dtrack step.
 Ratios are against the reference from the same run, so they hold on other machines too.
-Writes results/benchmark_tracking/<preset>/metrics.json.
+Writes results/benchmark_tracking/<preset>/metrics.json; docs/performance.md explains the numbers.
 """
 from __future__ import annotations
 
 import contextlib
+import importlib.util
+import json
+import os
 import pathlib
+import pickle
+import subprocess
+import sys
+import tempfile
 import time
 from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+import optax
 
 from dtrack import cell, conv, semantic
 from dtrack import filter as dt
+from dtrack.configs import with_features
 from experiments import results, tracking
 from experiments.moving_sensor import PRESETS as MS_PRESETS
 from experiments.moving_sensor import tracker_config
@@ -59,6 +79,15 @@ class Config:
     """Hidden maps the head reads (GRU3DilConvBias_48: 3 x 48)."""
     head_batch: int = 2
     """Sequences per head training step (experiments.semantics quick: 2)."""
+    pytorch_rows: tuple[str, ...] = ("gru3vo_45_b1", "gru3vo_45_b4", "dilbias16_100_b1",
+                                     "dilbias16_100_b4")
+    """Rows of tables vs_pytorch and flop_floor (names of ROWS: model, grid side, batch)."""
+    pytorch_repeats: int = 7
+    """Timed one-thread steps per framework and row (median reported), after one warm-up step."""
+    torch_compile: bool = True
+    """Also time torch.compile (minutes of compilation per row on a loaded core)."""
+    core: int = -1
+    """CPU core the one-thread subprocesses are pinned to; -1: the last one this process may use."""
     out: str = "results"
     """Root folder of the results."""
 
@@ -66,15 +95,28 @@ class Config:
 PRESETS = {
     "smoke": ("Seconds: tiny sizes.", Config(preset="smoke", sizes=("smoke",), batch_size=1,
                                              seq_len=4, repeats=1, head_grid=8,
-                                             head_features=8, head_batch=1)),
+                                             head_features=8, head_batch=1,
+                                             pytorch_rows=("smoke_12_b1",), pytorch_repeats=2,
+                                             torch_compile=False)),
     "quick": ("Default: both model sizes at batch 4.", Config()),
 }
 
-_VARIANTS = {  # name: (convolution used inside the cells, unroll)
-    "scan_custom_conv": (conv.conv2d, 1),
-    "unrolled_lax_conv": (conv.conv2d_reference, True),
-    "unrolled_custom_conv": (conv.conv2d, True),
-    "scan_lax_conv": (conv.conv2d_reference, 1),
+
+def _plain_conv(x, w, dilation=1):
+    """`conv2d_reference` of a cell's stacked parts (JAX's own gradients)."""
+    return conv.conv2d_reference(jnp.concatenate(x, -1) if isinstance(x, tuple) else x, w,
+                                 dilation)
+
+
+def _plain_one_map(x, w, dilation=1):
+    return conv.conv2d_reference(x, w, dilation)[..., 0]
+
+
+_VARIANTS = {  # name: (convolution and decoder convolution inside the cells, unroll)
+    "scan_custom_conv": ((conv.conv2d, conv.conv2d_one_map), 1),
+    "unrolled_lax_conv": ((_plain_conv, _plain_one_map), True),
+    "unrolled_custom_conv": ((conv.conv2d, conv.conv2d_one_map), True),
+    "scan_lax_conv": ((_plain_conv, _plain_one_map), 1),
 }
 
 
@@ -89,6 +131,12 @@ def _convolution(module, name: str, conv_fn):
         setattr(module, name, shipped)
 
 
+@contextlib.contextmanager
+def _cell_convolutions(convs):
+    with _convolution(cell, "conv2d", convs[0]), _convolution(cell, "conv2d_one_map", convs[1]):
+        yield
+
+
 def _batch(key, b, t, grid):
     sim_cfg = ms.MovingSensorConfig(dataset=2, seq_len=t, grid_size=grid[0])
     seq = ms.sample_batch(ms.dataset_keys(0, "train", b), sim_cfg, ms.MovingSensorParams())
@@ -98,10 +146,10 @@ def _batch(key, b, t, grid):
 
 def _train_step_times(cfg: Config, size: str, tcfg, params, batch) -> dict:
     out = {}
-    for name, (conv_fn, unroll) in _VARIANTS.items():
+    for name, (convs, unroll) in _VARIANTS.items():
         if name == "scan_lax_conv" and size not in cfg.scan_lax_sizes:
             continue
-        with _convolution(cell, "conv2d", conv_fn):
+        with _cell_convolutions(convs):
             grad = jax.jit(jax.value_and_grad(
                 lambda p, u=unroll: dt.sequence_loss(tcfg, p, batch, u)[0]))
             out[name] = tracking.timed(grad, params, repeats=cfg.repeats)
@@ -156,12 +204,319 @@ def _simulator_rate(cfg: Config) -> float:
     return 32 / dt_s
 
 
+def _weight_grad_times(cfg: Config) -> dict:
+    """Seconds of one cell weight gradient, split into <= 16-map convolutions as shipped, and as
+    one convolution (YNNPACK's path for more than 16 maps)."""
+    out = {}
+    for name, (n, hw, k, d, c_in, c_out) in {"dilbias16_100_b1": (1, 100, 3, 2, 32, 32),
+                                             "dilbias16_100_b4": (4, 100, 3, 2, 32, 32),
+                                             "gru3vo16_45_b4": (4, 45, 7, 1, 32, 32)}.items():
+        x = jax.random.normal(jax.random.key(4), (n, hw, hw, c_in))
+        g = jax.random.normal(jax.random.key(5), (n, hw, hw, c_out))
+        times = {}
+        for label, features in (("split", conv._EIGEN_FEATURES), ("one_conv", 10 ** 9)):
+            with _convolution(conv, "_EIGEN_FEATURES", features):
+                f = jax.jit(lambda x, g: conv._weight_grad(x, g, k, d))
+                times[label] = tracking.timed(f, x, g, repeats=5 * cfg.repeats)
+        out[f"{name}/split_ms"] = 1e3 * times["split"]
+        out[f"{name}/one_conv_ms"] = 1e3 * times["one_conv"]
+        out[f"{name}/ratio_split_to_one_conv"] = times["split"] / times["one_conv"]
+    return out
+
+
+# ----------------------------------------------------------------------------- vs PyTorch
+# name: (model, grid side, cell size [m], batch, maps per layer or None, kernel or None)
+ROWS = {
+    "gru3vo_45_b1": ("GRU3_VO", 45, 1.0, 1, 8, 5),
+    "gru3vo_45_b4": ("GRU3_VO", 45, 1.0, 4, 8, 5),
+    "dilbias16_100_b1": ("GRU3DilConvBias_16", 100, 0.2, 1, None, None),
+    "dilbias16_100_b4": ("GRU3DilConvBias_16", 100, 0.2, 4, None, None),
+    "smoke_12_b1": ("GRU3_VO", 12, 1.0, 1, 4, 3),
+}
+
+
+def row_config(name: str) -> tuple[dt.TrackerConfig, int]:
+    """The tracker and batch size of a row of `vs_pytorch`."""
+    model, side, cell_size, batch, features, kernel = ROWS[name]
+    tcfg = dt.build(model, grid_shape=(side, side), cell_size=cell_size)
+    return (tcfg if features is None else with_features(tcfg, features, kernel)), batch
+
+
+def synthetic_batch(tcfg: dt.TrackerConfig, batch: int, seq_len: int, seed: int = 1) -> dict:
+    """A training batch of random grids (NumPy): speed does not depend on the values."""
+    rng = np.random.default_rng(seed)
+    shape = (batch, seq_len, *tcfg.grid_shape)
+    vis = (rng.random(shape) > 0.3).astype(np.float32)
+    occ = vis * (rng.random(shape) > 0.9).astype(np.float32)
+    ego = (rng.normal(size=(batch, seq_len, 3)) * [0.5, 0.5, 0.1]).astype(np.float32)
+    return {"visibility": vis, "occupancy": occ, "ego": ego,
+            "shown": np.asarray(tracking.schedule(seq_len, seq_len // 2, seq_len - seq_len // 2))}
+
+
+def network_convolutions(tcfg: dt.TrackerConfig, batch: int) -> dict:
+    """The convolutions of one filter step: name -> (input shape, kernel shape, dilation)."""
+    hw, out, c_in = tcfg.grid_shape, {}, tcfg.input_channels
+    if tcfg.encoder_features:
+        k = tcfg.encoder_kernel
+        out["encoder"] = ((batch, *hw, c_in), (k, k, c_in, tcfg.encoder_features), 1)
+        c_in = tcfg.encoder_features
+    for l, s in enumerate(tcfg.layers):
+        shape = (batch, *hw, c_in + s.features)
+        for part, c_out in (("gates", 2 * s.features), ("cand", s.features)):
+            if s.kind == "rnn" and part == "cand":
+                continue
+            c = s.features if s.kind == "rnn" else c_out
+            out[f"L{l} {part} {c_in + s.features}->{c} {s.kernel}x{s.kernel} d{s.dilation}"] = (
+                shape, (s.kernel, s.kernel, c_in + s.features, c), s.dilation)
+        c_in = s.features
+    k = tcfg.decoder_kernel
+    out[f"decoder {tcfg.decoder_features}->1 {k}x{k}"] = (
+        (batch, *hw, tcfg.decoder_features), (k, k, tcfg.decoder_features, 1), 1)
+    return out
+
+
+def conv_flops(x_shape, w_shape) -> float:
+    """Multiply-adds x 2 of a 'same' convolution."""
+    return 2.0 * np.prod(x_shape[:-1]) * np.prod(w_shape)
+
+
+def training_flops(tcfg: dt.TrackerConfig, batch: int, seq_len: int) -> float:
+    """Convolution FLOPs of one training step: 3 x the forward's (the backward pass has an
+    input- and a weight-gradient convolution per convolution)."""
+    per_step = sum(conv_flops(x, w) for x, w, _ in network_convolutions(tcfg, batch).values())
+    return 3.0 * seq_len * per_step
+
+
+def _reply(msg: dict) -> None:
+    print("@@" + json.dumps(msg), flush=True)
+
+
+def serve(info: dict, handlers: dict, peak) -> None:
+    """A one-thread worker's loop: `info`, then for every command on stdin one timed call of
+    `handlers[command]` (`{'wall': s, 'cpu': s}`), or the peak convolution rates for 'peak'."""
+    _reply(dict(info, threads=len(os.listdir("/proc/self/task")),
+                affinity=sorted(os.sched_getaffinity(0))))
+    for line in sys.stdin:
+        cmd = line.strip()
+        if cmd == "quit":
+            return
+        if cmd == "peak":
+            _reply(peak())
+            continue
+        w0, c0 = time.perf_counter(), time.process_time()
+        handlers[cmd]()
+        _reply({"wall": time.perf_counter() - w0, "cpu": time.process_time() - c0})
+
+
+def _best_rate(run, flops: float, repeats: int = 5) -> float:
+    run()
+    best = min(_timed_once(run) for _ in range(repeats))
+    return flops / best / 1e9
+
+
+def _timed_once(run) -> float:
+    t0 = time.perf_counter()
+    run()
+    return time.perf_counter() - t0
+
+
+def _jax_session(spec: dict, params, batch) -> tuple[dict, dict, object]:
+    tcfg, _ = row_config(spec["row"])
+    loss = lambda p, b: dt.sequence_loss(tcfg, p, b)[0]
+    tx = optax.adam(1e-3)
+
+    def train_step(p, o, b):
+        value, grads = jax.value_and_grad(loss)(p, b)
+        updates, o = tx.update(grads, o, p)
+        return optax.apply_updates(p, updates), o, value
+
+    batch = jax.tree.map(jnp.asarray, batch)
+    state = [jax.tree.map(jnp.asarray, params), None]
+    state[1] = tx.init(state[0])
+    t0 = time.perf_counter()
+    train = jax.jit(train_step).lower(state[0], state[1], batch).compile()
+    t1 = time.perf_counter()
+    forward = jax.jit(loss).lower(state[0], batch).compile()
+    t2 = time.perf_counter()
+    info = {"loss": float(forward(state[0], batch)), "params": dt.count_params(params),
+            "compile_s": t1 - t0, "forward_compile_s": t2 - t1}
+
+    def step():
+        state[0], state[1], value = train(state[0], state[1], batch)
+        jax.block_until_ready(value)
+
+    handlers = {"train": step,
+                "forward": lambda: jax.block_until_ready(forward(state[0], batch))}
+    step()
+    handlers["forward"]()
+
+    def peak():
+        rates = {}
+        for name, (xs, ws, d) in network_convolutions(tcfg, int(batch["ego"].shape[0])).items():
+            x = jax.random.normal(jax.random.key(0), xs)
+            w = jax.random.normal(jax.random.key(1), ws)
+            f = jax.jit(lambda x, w, d=d: conv.conv2d_reference(x, w, d))
+            rates[name] = _best_rate(lambda: jax.block_until_ready(f(x, w)), conv_flops(xs, ws))
+        return rates
+
+    return info, handlers, peak
+
+
+def worker() -> None:
+    """Entry of a one-thread subprocess (`_Worker`): `sys.argv[1]` is the JSON spec."""
+    spec = json.loads(sys.argv[1])
+    with open(spec["data"], "rb") as f:
+        params, batch = pickle.load(f)
+    if spec["framework"] == "torch":
+        from experiments import torch_reference
+        info, handlers, peak = torch_reference.session(
+            row_config(spec["row"])[0], params, batch, spec["compile"])
+    else:
+        info, handlers, peak = _jax_session(spec, params, batch)
+    serve(info, handlers, peak)
+
+
+class _Worker:
+    """A subprocess pinned to one core that times single steps on request."""
+
+    def __init__(self, spec: dict, core: int, env: dict, log):
+        # Pinned before anything starts a thread; every thread started later inherits it.
+        code = (f"import os; os.sched_setaffinity(0, {{{int(core)}}}); "
+                "import experiments.benchmark_tracking as b; b.worker()")
+        self.log = log
+        self.proc = subprocess.Popen([sys.executable, "-c", code, json.dumps(spec)],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log,
+                                     text=True, env={**os.environ, **env})
+        self.info = self._read()
+
+    def _read(self) -> dict:
+        for line in self.proc.stdout:
+            if line.startswith("@@"):
+                return json.loads(line[2:])
+        self.log.flush()
+        tail = pathlib.Path(self.log.name).read_text()[-2000:]
+        raise RuntimeError(f"benchmark worker exited with {self.proc.wait()}:\n{tail}")
+
+    def __call__(self, cmd: str) -> dict:
+        self.proc.stdin.write(cmd + "\n")
+        self.proc.stdin.flush()
+        return self._read()
+
+    def close(self) -> None:
+        self.proc.stdin.write("quit\n")
+        self.proc.stdin.flush()
+        self.proc.wait(timeout=60)
+
+
+_ONE_THREAD = {
+    "jax": {"XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen="
+                          "false intra_op_parallelism_threads=1").strip()},
+    # Inductor's on-disk caches off: the compile times are those of a first run.
+    "torch": {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "TORCHINDUCTOR_FX_GRAPH_CACHE": "0",
+              "TORCHINDUCTOR_AUTOGRAD_CACHE": "0"},
+}
+
+
+def _median_times(workers: dict, commands: dict, repeats: int) -> dict:
+    """Median wall and CPU seconds per (worker, command), the workers alternating step by step
+    so that both see the same load on the shared core."""
+    times = {key: [] for key in commands}
+    for _ in range(repeats):
+        for key, (name, cmd) in commands.items():
+            times[key].append(workers[name](cmd))
+    return {key: {"wall": float(np.median([t["wall"] for t in ts])),
+                  "cpu_per_wall": float(sum(t["cpu"] for t in ts) / sum(t["wall"] for t in ts))}
+            for key, ts in times.items()}
+
+
+def _row_vs_pytorch(cfg: Config, row: str, core: int, with_torch: bool) -> tuple[dict, dict]:
+    tcfg, b = row_config(row)
+    params = jax.tree.map(np.asarray, dt.init_params(jax.random.key(0), tcfg))
+    batch = synthetic_batch(tcfg, b, cfg.seq_len)
+    with tempfile.TemporaryDirectory() as tmp, open(pathlib.Path(tmp) / "log", "w") as log:
+        data = pathlib.Path(tmp) / "data.pkl"
+        data.write_bytes(pickle.dumps((params, batch)))
+        spec = {"row": row, "data": str(data), "compile": cfg.torch_compile}
+        workers = {"jax": _Worker({**spec, "framework": "jax"}, core, _ONE_THREAD["jax"], log)}
+        commands = {"dtrack": ("jax", "train"), "dtrack_forward": ("jax", "forward")}
+        if with_torch:
+            workers["torch"] = _Worker({**spec, "framework": "torch"}, core,
+                                       _ONE_THREAD["torch"], log)
+            for mode in ("eager", "compiled") if cfg.torch_compile else ("eager",):
+                name = "torch" if mode == "eager" else "compiled"
+                commands[name] = ("torch", f"train/{mode}")
+                commands[f"{name}_forward"] = ("torch", f"forward/{mode}")
+        times = _median_times(workers, commands, cfg.pytorch_repeats)
+        rates = {f"dtrack {k}": v for k, v in workers["jax"]("peak").items()}
+        if with_torch:
+            rates.update({f"torch {k}": v for k, v in workers["torch"]("peak").items()})
+        infos = {k: w.info for k, w in workers.items()}
+        for w in workers.values():
+            w.close()
+    return _vs_row(times, infos), _floor_row(tcfg, b, cfg.seq_len, times, rates)
+
+
+def _vs_row(times: dict, infos: dict) -> dict:
+    row = {f"{k}_s": v["wall"] for k, v in times.items() if not k.endswith("_forward")}
+    row.update({f"{k[:-8]}_forward_s": v["wall"] for k, v in times.items()
+                if k.endswith("_forward")})
+    row.update({f"{k}_cpu_per_wall": v["cpu_per_wall"] for k, v in times.items()})
+    jx = infos["jax"]
+    row.update({"dtrack_compile_s": jx["compile_s"], "dtrack_forward_compile_s":
+                jx["forward_compile_s"], "params": jx["params"], "dtrack_loss": jx["loss"],
+                "threads_dtrack_process": jx["threads"], "core": jx["affinity"]})
+    if "torch" in infos:
+        tc = infos["torch"]
+        row["speedup"] = row["torch_s"] / row["dtrack_s"]
+        row["forward_speedup"] = row["torch_forward_s"] / row["dtrack_forward_s"]
+        if "compiled_s" in row:
+            row["speedup_vs_compiled"] = row["compiled_s"] / row["dtrack_s"]
+            row["forward_speedup_vs_compiled"] = (row["compiled_forward_s"]
+                                                  / row["dtrack_forward_s"])
+            row.update({"compiled_compile_s": tc["compile_s"],
+                        "compiled_forward_compile_s": tc["forward_compile_s"]})
+        row.update({"torch_params": tc["params"], "torch_loss": tc["loss"],
+                    "loss_rel_diff": abs(tc["loss"] - jx["loss"]) / abs(jx["loss"])})
+    return row
+
+
+def _floor_row(tcfg, batch: int, seq_len: int, times: dict, rates: dict) -> dict:
+    flops = training_flops(tcfg, batch, seq_len)
+    best = max(rates, key=rates.get)
+    floor_s = float(flops) / (rates[best] * 1e9)
+    row = {"gflop_per_step": float(flops) / 1e9, "peak_gflops": rates[best], "peak_conv": best,
+           "floor_s": floor_s, "dtrack_s": times["dtrack"]["wall"],
+           "fraction": floor_s / times["dtrack"]["wall"]}
+    row.update({f"rate_gflops/{k}": v for k, v in rates.items()})
+    if "torch" in times:
+        row["torch_fraction"] = floor_s / times["torch"]["wall"]
+    if "compiled" in times:
+        row["compiled_fraction"] = floor_s / times["compiled"]["wall"]
+    return row
+
+
+def _vs_pytorch(cfg: Config) -> tuple[dict, dict]:
+    with_torch = importlib.util.find_spec("torch") is not None
+    if not with_torch:
+        print("vs_pytorch: torch is not installed (pip install -e .[bench]); timing dtrack alone",
+              flush=True)
+    core = cfg.core if cfg.core >= 0 else max(os.sched_getaffinity(0))
+    vs, floor = {}, {}
+    for row in cfg.pytorch_rows:
+        vs[row], floor[row] = _row_vs_pytorch(cfg, row, core, with_torch)
+        print(row, {k: (round(v, 4) if isinstance(v, float) else v) for k, v in vs[row].items()},
+              flush=True)
+    if not with_torch:
+        vs = {"skipped": "torch is not installed: pip install -e .[bench]", **vs}
+    return vs, floor
+
+
 def main(cfg: Config) -> dict:
     t0 = time.perf_counter()
     tables = {}
     for size in cfg.sizes:
         ms_cfg = MS_PRESETS[size][1]
-        tcfg = tracker_config(ms_cfg, "GRU3_VO")
+        tcfg = tracker_config(ms_cfg, "GRU3_VO", 2)
         params = dt.init_params(jax.random.key(0), tcfg)
         batch = _batch(jax.random.key(1), cfg.batch_size, cfg.seq_len, tcfg.grid_shape)
         steps = _train_step_times(cfg, size, tcfg, params, batch)
@@ -177,8 +532,14 @@ def main(cfg: Config) -> dict:
     tables["semantic_head"] = _head_step_times(cfg)
     print("semantic_head", {k: round(v, 4) for k, v in tables["semantic_head"].items()},
           flush=True)
+    tables["weight_gradient"] = _weight_grad_times(cfg)
+    print("weight_gradient", {k: round(v, 4) for k, v in tables["weight_gradient"].items()},
+          flush=True)
     tables["simulator"] = {"sequences_per_s": _simulator_rate(cfg)}
-    print("simulator", tables["simulator"])
+    print("simulator", tables["simulator"], flush=True)
+    tables["vs_pytorch"], tables["flop_floor"] = _vs_pytorch(cfg)
+    print("flop_floor", {r: round(float(v["fraction"]), 3)
+                         for r, v in tables["flop_floor"].items()})
     out = pathlib.Path(cfg.out) / EXPERIMENT / cfg.preset
     path = results.write_metrics(out, experiment=EXPERIMENT, preset=cfg.preset, seeds=[0, 1, 2, 3],
                                  runtime_s=time.perf_counter() - t0, tables=tables, config=cfg,

@@ -14,7 +14,7 @@ predicted count is at least 25.
     python -m experiments.localisation smoke      # seconds, tiny images (used by the tests)
     python -m experiments.localisation paper      # denser repeats, larger vocabulary
 
-Writes results/localisation/<preset>/metrics.json (SPEC section 7) beside its PNG figures.
+Writes results/localisation/<preset>/metrics.json (docs/results_format.md) beside its PNG figures.
 """
 
 from __future__ import annotations

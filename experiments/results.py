@@ -1,4 +1,4 @@
-"""Writing results in the one format every experiment shares (SPEC section 7) and the preset CLI.
+"""Writing results in the one format every experiment shares (docs/results_format.md) and the preset CLI.
 
 `results/<experiment>/<preset>/metrics.json` holds the command that produced it, the seeds, the
 run time and package version, F1 `curves` and scalar `tables`; figures sit beside it.

@@ -33,7 +33,7 @@ Labels: the junction's per-cell classes on the observed occupied cells (static o
 thesis's "background", pedestrian, cyclist, vehicle); a return whose cell holds no labelled object
 (a boundary cell, see sims.intersection) is left out. Binary: moving agents are DYNAMIC, everything
 else, temporarily stopped agents included, STATIC. Writes results/semantics/<preset>/metrics.json
-(SPEC 7: table `iou`, curve `dataset2/GRU3_VO_semantic`) and the figures beside it.
+(docs/results_format.md: table `iou`, curve `dataset2/GRU3_VO_semantic`) and the figures beside it.
 """
 from __future__ import annotations
 

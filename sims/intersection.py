@@ -6,8 +6,8 @@ crossings and buildings; a 270 deg laser on a pavement corner ray-traces them ev
 scan is rasterised into the thesis grid (100 x 100 cells of 0.2 m, sensor-centred). Each frame
 also carries the unoccluded occupancy, a per-cell class label and a moving-object mask.
 
-The real data are not available offline, so this procedural junction replaces them (SPEC 2 names
-SUMO; a pure-JAX engine keeps sampling jit-compiled and batched on the accelerator). Choices the
+The real data are not available offline, so this procedural junction replaces them (rather than SUMO,
+which the drive uses: a pure-JAX engine keeps sampling jit-compiled and batched on the accelerator). Choices the
 thesis leaves open, with reasons (lengths in metres, times in seconds, junction frame `J`: origin
 at the junction centre, X north, Y east, heading clockwise from north, docs/conventions.md):
 - Layout: two crossing roads of one lane per direction (`road_half` 3.75 m each side of the

@@ -1,4 +1,4 @@
-"""End-to-end smoke runs of the experiment CLIs: the results format of SPEC section 7."""
+"""End-to-end smoke runs of the experiment CLIs: the results format of docs/results_format.md."""
 import json
 
 import numpy as np

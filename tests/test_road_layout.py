@@ -1,4 +1,4 @@
-"""Smoke run of experiments.road_layout: the SPEC section 7 record, curve names, tables and
+"""Smoke run of experiments.road_layout: the docs/results_format.md record, curve names, tables and
 figures of chapter 6."""
 import dataclasses
 import json

@@ -1,5 +1,5 @@
 """Smoke run of the semantic-transfer CLI (experiments.semantics): Table 4.1 rows and columns,
-the binary F1, the 5.5 curve in the SPEC section 7 format, and CLI validation."""
+the binary F1, the 5.5 curve in the docs/results_format.md format, and CLI validation."""
 import dataclasses
 import json
 import re

@@ -1,5 +1,5 @@
-"""Smoke run of the chapter 4 architecture study CLI (experiments.static_intersection): the SPEC
-section 7 results format, curve lengths and blanked flags, baselines, and CLI validation."""
+"""Smoke run of the chapter 4 architecture study CLI (experiments.static_intersection): the
+results format (docs/results_format.md), curve lengths and blanked flags, baselines, and CLI validation."""
 import dataclasses
 import json
 import re
