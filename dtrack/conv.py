@@ -25,6 +25,7 @@ rounding; `tests/test_conv.py` checks values and gradients against it.
 """
 from __future__ import annotations
 
+import contextlib
 from functools import partial
 
 import jax
@@ -83,7 +84,8 @@ def _input_grad(g: jax.Array, w: jax.Array, dilation: int) -> jax.Array:
 _EIGEN_FEATURES = 16
 
 
-def _weight_grad(x: jax.Array, g: jax.Array, k: int, dilation: int) -> jax.Array:
+def weight_gradient(x: jax.Array, g: jax.Array, k: int, dilation: int,
+                    max_features: int = _EIGEN_FEATURES) -> jax.Array:
     """dw[a, b, i, o] = sum_{n,y,x} xpad[n, y + a*d, x + b*d, i] * g[n, y, x, o], `(k, k, C_in,
     C_out)`: 'VALID' convolutions in which the input channels play the batch, the batch the
     input features and the cotangent the (H x W) kernel, so each output position is one tap."""
@@ -92,7 +94,7 @@ def _weight_grad(x: jax.Array, g: jax.Array, k: int, dilation: int) -> jax.Array
     lhs = xp.transpose(3, 1, 2, 0)  # (C_in, H + 2p, W + 2p, N): channels as batch
     rhs = g.transpose(1, 2, 0, 3)  # (H, W, N, C_out): the cotangent as an HWIO kernel
     c_out = g.shape[-1]
-    n = -(-c_out // _EIGEN_FEATURES)
+    n = -(-c_out // max_features)
     bounds = [c_out * i // n for i in range(n + 1)]
     dw = jnp.concatenate([lax.conv_general_dilated(lhs, rhs[..., lo:hi], (dilation, dilation),
                                                    "VALID", dimension_numbers=_DN)
@@ -132,7 +134,7 @@ def _conv_parts_bwd(dilation, res, g):
         for i, want in enumerate(wanted):
             if want:
                 grads[i] = dx[..., starts[i] - lo:starts[i + 1] - lo]
-    dw = _weight_grad(x, g, w.shape[0], dilation).astype(w.dtype) if tags[0].shape[0] else None
+    dw = weight_gradient(x, g, w.shape[0], dilation).astype(w.dtype) if tags[0].shape[0] else None
     return (dw, *grads)
 
 
@@ -161,8 +163,26 @@ def conv2d(x: jax.Array | tuple[jax.Array, ...], w: jax.Array, dilation: int = 1
                          f"{[p.shape for p in parts]}")
     _check(jax.ShapeDtypeStruct(lead + parts[0].shape[-3:-1] + (sum(p.shape[-1] for p in parts),),
                                 parts[0].dtype), w)
+    if not _CUSTOM[0]:
+        return conv2d_reference(jnp.concatenate(parts, -1), w, dilation)
     y = _conv_parts(int(dilation), w, *(p.reshape((-1,) + p.shape[-3:]) for p in parts))
     return y.reshape(lead + y.shape[1:])
+
+
+_CUSTOM = [True]  # read at trace time by conv2d and conv2d_one_map
+
+
+@contextlib.contextmanager
+def lax_gradients():
+    """Inside this context, `conv2d` and `conv2d_one_map` trace as plain `conv2d_reference`
+    (JAX's own autodiff): the reference their custom VJPs are tested and timed against. It
+    affects what is traced inside it only; functions jitted before keep their compiled form."""
+    previous = _CUSTOM[0]
+    _CUSTOM[0] = False
+    try:
+        yield
+    finally:
+        _CUSTOM[0] = previous
 
 
 # ----------------------------------------------------------------------------- one output map
@@ -222,6 +242,8 @@ def conv2d_one_map(x: jax.Array, w: jax.Array, dilation: int = 1) -> jax.Array:
     _check(x, w)
     if w.shape[3] != 1:
         raise ValueError(f"conv2d_one_map: w must have one output map, got shape {w.shape}")
+    if not _CUSTOM[0]:
+        return conv2d_reference(x, w, dilation)[..., 0]
     lead = x.shape[:-3]
     y = _one_map(x.reshape((-1,) + x.shape[-3:]), w, int(dilation))
     return y.reshape(lead + y.shape[1:])

@@ -324,13 +324,6 @@ def _run(cfg: TrackerConfig, params: dict, state: State, obs: jax.Array,
     return (*(jnp.moveaxis(y, 0, t_axis) for y in ys), state)
 
 
-def _run_hidden(cfg: TrackerConfig, params: dict, state: State, obs: jax.Array,
-                ego: jax.Array | None, layout: jax.Array | None = None
-                ) -> tuple[jax.Array, jax.Array, State]:
-    """`_run` with `hidden=True`; the semantic heads (dtrack.semantic) read its hidden states."""
-    return _run(cfg, params, state, obs, ego, 1, layout, hidden=True)
-
-
 _step_jit = jax.jit(_step, static_argnums=0)
 _run_jit = jax.jit(_run, static_argnums=(0, 5, 7))
 

@@ -33,6 +33,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from functools import partial
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -136,17 +137,19 @@ def init_head(key: jax.Array, head: HeadConfig, n_in: int) -> dict:
                                 else 1)}
 
 
-def apply_head(params: dict, head: HeadConfig, feats: jax.Array) -> jax.Array:
+def apply_head(params: dict, head: HeadConfig, feats: jax.Array,
+               conv: Callable = conv2d_reference) -> jax.Array:
     """Logits from features `(..., H, W, C)`: `(..., H, W, K)` for 'softmax', `(..., H, W)` (of
     DYNAMIC) for the binary heads.
 
     The head runs once on the stacked states of every step, outside the tracker's `lax.scan`, so
     it uses JAX's own convolution gradients (`dtrack.conv.conv2d_reference`), which XLA:CPU runs
-    faster there than `conv2d`'s scan-friendly ones."""
+    faster there than `conv2d`'s scan-friendly ones; `conv` replaces it (the benchmark times
+    both)."""
     x = feats
     if head.kind == "mlp":
-        x = jax.nn.sigmoid(conv2d_reference(x, params["hidden"]["w"]) + params["hidden"]["b"])
-    logits = conv2d_reference(x, params["out"]["w"]) + params["out"]["b"]
+        x = jax.nn.sigmoid(conv(x, params["hidden"]["w"]) + params["hidden"]["b"])
+    logits = conv(x, params["out"]["w"]) + params["out"]["b"]
     return logits[..., 0] if head.binary else logits
 
 
@@ -204,7 +207,7 @@ def tracker_outputs(cfg: TrackerConfig, tracker: dict, batch: dict) -> tuple[jax
     obs = _inputs(batch)
     state = dt.init_state(cfg, obs.shape[:-4])
     ego = batch.get("ego") if cfg.ego_warp else None
-    logits, hidden, _ = dt._run_hidden(cfg, tracker, state, obs, ego, batch.get("layout"))
+    logits, hidden, _ = dt.run_hidden(cfg, tracker, obs, ego, state, batch.get("layout"))
     return logits, hidden
 
 

@@ -31,6 +31,7 @@ Writes results/benchmark_tracking/<preset>/metrics.json; docs/performance.md exp
 from __future__ import annotations
 
 import contextlib
+import functools
 import importlib.util
 import json
 import os
@@ -102,39 +103,17 @@ PRESETS = {
 }
 
 
-def _plain_conv(x, w, dilation=1):
-    """`conv2d_reference` of a cell's stacked parts (JAX's own gradients)."""
-    return conv.conv2d_reference(jnp.concatenate(x, -1) if isinstance(x, tuple) else x, w,
-                                 dilation)
-
-
-def _plain_one_map(x, w, dilation=1):
-    return conv.conv2d_reference(x, w, dilation)[..., 0]
-
-
-_VARIANTS = {  # name: (convolution and decoder convolution inside the cells, unroll)
-    "scan_custom_conv": ((conv.conv2d, conv.conv2d_one_map), 1),
-    "unrolled_lax_conv": ((_plain_conv, _plain_one_map), True),
-    "unrolled_custom_conv": ((conv.conv2d, conv.conv2d_one_map), True),
-    "scan_lax_conv": ((_plain_conv, _plain_one_map), 1),
+_VARIANTS = {  # name: (JAX's own convolution gradients inside the cells, unroll)
+    "scan_custom_conv": (False, 1),
+    "unrolled_lax_conv": (True, True),
+    "unrolled_custom_conv": (False, True),
+    "scan_lax_conv": (True, 1),
 }
 
 
-@contextlib.contextmanager
-def _convolution(module, name: str, conv_fn):
-    """`module.<name>` (a convolution the module looks up at trace time) is `conv_fn` inside."""
-    shipped = getattr(module, name)
-    setattr(module, name, conv_fn)
-    try:
-        yield
-    finally:
-        setattr(module, name, shipped)
-
-
-@contextlib.contextmanager
-def _cell_convolutions(convs):
-    with _convolution(cell, "conv2d", convs[0]), _convolution(cell, "conv2d_one_map", convs[1]):
-        yield
+def _cell_convolutions(lax_gradients: bool):
+    """The cells' convolutions as shipped, or plain lax ones (`dtrack.conv.lax_gradients`)."""
+    return conv.lax_gradients() if lax_gradients else contextlib.nullcontext()
 
 
 def _batch(key, b, t, grid):
@@ -160,8 +139,8 @@ def _forward_times(cfg: Config, tcfg, params) -> dict:
     obs = jnp.zeros((*tcfg.grid_shape, 2))
     state = dt.init_state(tcfg)
     ego = jnp.array([0.5, 0.0, 0.1])
-    step = jax.jit(lambda p, s, o, e: dt._step(tcfg, p, s, o, e))
-    pred = jax.jit(lambda p, s, e: dt._run(tcfg, p, s, jnp.zeros((10, *obs.shape)), e))
+    step = jax.jit(lambda p, s, o, e: dt.step(tcfg, p, s, o, e))
+    pred = jax.jit(lambda p, s, e: dt.run(tcfg, p, jnp.zeros((10, *obs.shape)), e, s))
     return {"filter_step_ms": 1e3 * tracking.timed(step, params, state, obs, ego,
                                                    repeats=10 * cfg.repeats),
             "predict_10_steps_ms": 1e3 * tracking.timed(pred, params, state,
@@ -180,14 +159,13 @@ def _head_step_times(cfg: Config) -> dict:
     head = semantic.multiclass_head()
     params = semantic.init_head(jax.random.key(3), head, cfg.head_features)
 
-    def loss(p, h, y, m):
-        return semantic.weighted_cross_entropy(semantic.apply_head(p, head, h), y, m)
+    def loss(p, h, y, m, conv):
+        return semantic.weighted_cross_entropy(semantic.apply_head(p, head, h, conv), y, m)
 
     out = {}
     for name, conv_fn in (("lax_conv", conv.conv2d_reference), ("custom_conv", conv.conv2d)):
-        with _convolution(semantic, "conv2d_reference", conv_fn):
-            grad = jax.jit(jax.value_and_grad(loss))
-            out[f"train_step_s/{name}"] = tracking.timed(grad, params, hidden, labels, mask,
+        grad = jax.jit(jax.value_and_grad(functools.partial(loss, conv=conv_fn)))
+        out[f"train_step_s/{name}"] = tracking.timed(grad, params, hidden, labels, mask,
                                                          repeats=cfg.repeats)
     out["ratio_to_lax_conv/custom_conv"] = (out["train_step_s/custom_conv"]
                                             / out["train_step_s/lax_conv"])
@@ -214,10 +192,9 @@ def _weight_grad_times(cfg: Config) -> dict:
         x = jax.random.normal(jax.random.key(4), (n, hw, hw, c_in))
         g = jax.random.normal(jax.random.key(5), (n, hw, hw, c_out))
         times = {}
-        for label, features in (("split", conv._EIGEN_FEATURES), ("one_conv", 10 ** 9)):
-            with _convolution(conv, "_EIGEN_FEATURES", features):
-                f = jax.jit(lambda x, g: conv._weight_grad(x, g, k, d))
-                times[label] = tracking.timed(f, x, g, repeats=5 * cfg.repeats)
+        for label, features in (("split", 16), ("one_conv", 10 ** 9)):
+            f = jax.jit(lambda x, g, m=features: conv.weight_gradient(x, g, k, d, m))
+            times[label] = tracking.timed(f, x, g, repeats=5 * cfg.repeats)
         out[f"{name}/split_ms"] = 1e3 * times["split"]
         out[f"{name}/one_conv_ms"] = 1e3 * times["one_conv"]
         out[f"{name}/ratio_split_to_one_conv"] = times["split"] / times["one_conv"]

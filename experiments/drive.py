@@ -192,7 +192,7 @@ def main(cfg: Config) -> dict:
         params, runs = tracking.train_and_select(
             cfg, tcfg, data, cfg.shown_mask,
             pathlib.Path(cfg.ckpt_root) / EXPERIMENT / cfg.preset / short)
-        probs[short] = tracking.predict_logits(tcfg, params, data["test"], cfg.shown_mask)
+        probs[short] = tracking.predict_probs(tcfg, params, data["test"], cfg.shown_mask)
         info["models"][short] = {"architecture": name, "params": dt.count_params(params),
                                  "runs": runs, "train_s": time.perf_counter() - t}
     f1 = {name: tracking.f1_per_frame(p, data["test"]) for name, p in probs.items()}

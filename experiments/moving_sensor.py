@@ -124,7 +124,7 @@ def make_datasets(cfg: Config, dataset: int) -> dict[str, dict]:
 
 
 def evaluate(cfg: Config, tcfg: dt.TrackerConfig, params: dict, test: dict):
-    prob = tracking.predict_logits(tcfg, params, test, cfg.shown_mask)
+    prob = tracking.predict_probs(tcfg, params, test, cfg.shown_mask)
     f1 = tracking.f1_per_frame(prob, test)
     return prob, f1
 

@@ -215,7 +215,7 @@ def main(cfg: Config) -> dict:
             params, runs = tracking.train_and_select(
                 cfg, tcfg, data, cfg.shown_mask,
                 pathlib.Path(cfg.ckpt_root) / EXPERIMENT / cfg.preset / f"{rec.name}_{model}")
-            probs[model] = tracking.predict_logits(tcfg, params, data["test"], cfg.shown_mask)
+            probs[model] = tracking.predict_probs(tcfg, params, data["test"], cfg.shown_mask)
             info[rec.name]["models"][model] = {"params": dt.count_params(params), "runs": runs}
             _save_bundle(cfg, tcfg, params, rec, runs, out / "bundles" / f"{rec.name}_{model}")
         for name in (*MODELS, *BASELINES):

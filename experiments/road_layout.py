@@ -258,7 +258,7 @@ def run_layouts(cfg: Config, name: str, out: pathlib.Path) -> dict:
             np.mean([r["epochs_to_converge"] for r in runs]))
         for split in ("test", "train"):
             subset = data["test" if split == "test" else "train_eval"]
-            prob = tracking.predict_logits(tcfg, params, subset, lay.shown, keep=lay.keep)
+            prob = tracking.predict_probs(tcfg, params, subset, lay.shown, keep=lay.keep)
             f1 = tracking.f1_per_frame(prob, subset)
             key = f"{name}_{split}"
             mean, std = metrics.f1_curve(f1)

@@ -37,12 +37,14 @@ import numpy as np
 
 from dtrack import baselines, metrics
 from dtrack import filter as dt
-from dtrack.configs import NAMES
 from experiments import figures, results, tracking
 from sims import intersection as si
 
 EXPERIMENT = "static_intersection"
-ARCHITECTURES = NAMES[:12]  # the Fig 4.8 models (the rest of NAMES are chapter 5's)
+ARCHITECTURES = ("RNN16_encoder", "RNN48_encoder", "RNN48", "RNN48_split", "GRU3_16_ker3",
+                 "GRU3_16_ker5", "GRU3_16_ker7", "GRU3DilConv_16", "GRU3DilConv_16_A",
+                 "GRU3DilConvBias_16", "GRU3DilConv_48", "GRU3DilConvBias_48")
+"""The twelve trackers of Fig 4.8 (dtrack.configs names)."""
 PANELS = {  # thesis Fig 4.8
     "a": ("capacity and memory unit",
           ("RNN16_encoder", "RNN48_encoder", "RNN48", "RNN48_split", "GRU3_16_ker5")),
@@ -327,7 +329,7 @@ def main(cfg: Config) -> dict:
     for name in cfg.models:
         tcfg, params, runs = trained_tracker(cfg, name)
         trained[name] = (tcfg, params)
-        probs[name] = tracking.predict_logits(tcfg, params, test, cfg.shown_mask)
+        probs[name] = tracking.predict_probs(tcfg, params, test, cfg.shown_mask)
         f1s[name] = tracking.f1_per_frame(probs[name], test)
         best = min(runs, key=lambda r: r["best_val_loss"] if r["best_val_loss"] == r[
             "best_val_loss"] else np.inf)

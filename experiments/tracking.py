@@ -305,7 +305,7 @@ def run_parallel(fn: Callable, tasks: list[tuple], jobs: int) -> list:
             del os.environ["XLA_FLAGS"]
 
 
-def predict_logits(cfg: dt.TrackerConfig, params: dict, data: dict, shown: np.ndarray,
+def predict_probs(cfg: dt.TrackerConfig, params: dict, data: dict, shown: np.ndarray,
                    batch_size: int = 16, keep: np.ndarray | None = None) -> np.ndarray:
     """Occupancy probabilities (N, T, H, W) of the filter on every sequence of `data`."""
     fn = jax.jit(lambda p, b: jax.nn.sigmoid(dt.sequence_loss(cfg, p, b)[1]["logits"]))

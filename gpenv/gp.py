@@ -104,12 +104,6 @@ def lower_inverse_from_cholesky(L):
     return jnp.tril(jax.lax.bitcast_convert_type(raw, jnp.float64))
 
 
-def inverse_from_cholesky(L):
-    """K^-1 (N, N), symmetric, from the lower factor of K."""
-    lower = lower_inverse_from_cholesky(L)
-    return lower + jnp.tril(lower, -1).T
-
-
 def constrain(u, noise_floor: float = 0.0, xp=jnp):
     """Unconstrained vector u (B + 2,) -> (lengthscales (B,), signal var, noise var).
 

@@ -5,10 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dtrack import cell, layout_net
+from dtrack import conv
 from dtrack import filter as dt
 from dtrack.configs import NAMES, LayerSpec, build
-from dtrack.conv import conv2d_reference
 
 GRID = (12, 12)
 
@@ -141,15 +140,11 @@ def test_bad_inputs_raise_clear_errors():
         dt.predict(cfg, params, state, 0, jnp.zeros((0, 3)))
 
 
-def _plain_conv(x, w, dilation=1):
-    return conv2d_reference(jnp.concatenate(x, -1) if isinstance(x, tuple) else x, w, dilation)
-
-
 @pytest.mark.parametrize("name,overrides", [
     ("GRU3_VO", {"layers": tuple(LayerSpec("gru", 8, 5) for _ in range(3))}),
     ("GRU3DilConvBias_16", {}), ("RNN16_encoder", {}), ("DynamicKernels", {}),
     ("DynamicBiases", {})])
-def test_training_loss_and_gradients_equal_plain_convolutions(name, overrides, monkeypatch):
+def test_training_loss_and_gradients_equal_plain_convolutions(name, overrides):
     # The shipped formulation (stacked-part convolutions, split weight gradients, the decoder by
     # taps) against the same filter on plain lax convolutions and JAX's own autodiff.
     cfg, params = _setup(name, **overrides)
@@ -160,10 +155,8 @@ def test_training_loss_and_gradients_equal_plain_convolutions(name, overrides, m
         batch["layout"] = jax.random.uniform(jax.random.key(12), (2, *GRID, cfg.layout_channels))
     loss = lambda p: dt.sequence_loss(cfg, p, batch)[0]
     got_loss, got = jax.jit(jax.value_and_grad(loss))(params)
-    monkeypatch.setattr(cell, "conv2d", _plain_conv)
-    monkeypatch.setattr(layout_net, "conv2d", _plain_conv)
-    monkeypatch.setattr(cell, "conv2d_one_map", lambda x, w: conv2d_reference(x, w)[..., 0])
-    want_loss, want = jax.jit(jax.value_and_grad(loss))(params)
+    with conv.lax_gradients():
+        want_loss, want = jax.jit(jax.value_and_grad(loss))(params)
     assert abs(float(got_loss - want_loss)) <= 1e-5 * abs(float(want_loss))
     for path, a, b in zip(*zip(*jax.tree_util.tree_flatten_with_path(got)[0]),
                           jax.tree.leaves(want)):

@@ -63,7 +63,7 @@ def test_bundle_reproduces_the_experiment_predictions(smoke):
     assert trained.provenance["recording"] == "intel"
     rec = recorded.load_log(cfg, recorded.SHIPPED_LOGS[0])
     test = recorded.split(cfg, rec)["test"]
-    probs = tracking.predict_logits(trained.cfg, trained.params, test, cfg.shown_mask)
+    probs = tracking.predict_probs(trained.cfg, trained.params, test, cfg.shown_mask)
     f1 = tracking.f1_per_frame(probs, test)
     np.testing.assert_allclose(f1.mean(0), record["curves"]["intel/GRU3_VO"]["f1_mean"],
                                atol=1e-6)
