@@ -11,9 +11,10 @@ unoccluded occupancy now and seconds ahead, and the robot-side path around it.
 Modules: `filter` (the filter: build, init_params, step, run, predict), `scan` (scans and point
 clouds to grids), `se2` (poses), `grid`, `bundle` (trained trackers on disk), `stream` (the
 robot loop), `recording` (recorded logs: CARMEN, ROS bags via `dtrack.rosbag`), `train`,
-`baselines`, `metrics`, `semantic`. `dtrack` never imports the simulators or the experiments.
+`baselines`, `metrics`, `semantic`, `ensemble` (K trackers trained and run together) and
+`calibration` (reliability of predicted occupancy). `dtrack` never imports the simulators or the experiments.
 """
-from dtrack import filter, grid, scan, se2  # noqa: A004 (the module is the filter)
+from dtrack import calibration, ensemble, filter, grid, scan, se2  # noqa: A004 (the module is the filter)
 from dtrack.bundle import Bundle, load as load_bundle, save as save_bundle
 from dtrack.configs import CONTEXT_NAMES, NAMES, LayerSpec, TrackerConfig, build
 from dtrack.filter import init_params, init_state, predict, run, step
@@ -22,7 +23,7 @@ from dtrack.recording import Recording, read as read_recording
 from dtrack.scan import ScanConfig, rasterise, scan_from_points
 from dtrack.stream import StreamingTracker
 
-__all__ = ["filter", "grid", "scan", "se2", "Bundle", "load_bundle", "save_bundle",
+__all__ = ["calibration", "ensemble", "filter", "grid", "scan", "se2", "Bundle", "load_bundle", "save_bundle",
            "CONTEXT_NAMES", "NAMES", "LayerSpec", "TrackerConfig", "build", "init_params",
            "init_state", "predict", "run", "step", "GridConfig", "Recording", "read_recording",
            "ScanConfig", "rasterise", "scan_from_points", "StreamingTracker"]
