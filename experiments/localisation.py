@@ -10,7 +10,7 @@ prediction is squared back (`target_transform`, `to_counts`; `--target count` fi
 thesis does). Table 3.1's F1 is unchanged in meaning: a place counts as localised when the
 predicted count is at least 25.
 
-    python -m experiments.localisation quick      # ~4 min on one core when nothing is cached
+    python -m experiments.localisation            # quick: ~4 min on one core when nothing is cached
     python -m experiments.localisation smoke      # seconds, tiny images (used by the tests)
     python -m experiments.localisation paper      # denser repeats, larger vocabulary
 
@@ -46,8 +46,8 @@ BLOCK_NAMES = {"bow": ("bow", "d", "c"), "dap": ("s", "d", "c"), "no_appearance"
 
 @dataclasses.dataclass(frozen=True)
 class Config:
-    preset: str = "quick"  # name of the output folder under out_dir
-    out_dir: Path = Path("results/localisation")
+    preset: str = "quick"  # results go to <out>/localisation/<preset>/
+    out: str = "results"  # root folder of the results
     cache_dir: Path | None = Path("~/.cache/predictive-sensing/teach_repeat")  # renders; None: no cache
     seed: int = 0  # appearance, controller, noise and GP-restart seed
     world_seed: int = 0  # layout and textures of the park
@@ -274,7 +274,7 @@ def _predictor(fitted, target: str):
 
 def main(cfg: Config, command: str | None = None) -> dict:
     t0 = time.perf_counter()
-    out = Path(cfg.out_dir) / cfg.preset
+    out = Path(cfg.out) / "localisation" / cfg.preset
     out.mkdir(parents=True, exist_ok=True)
     cache = None if cfg.cache_dir is None else Path(cfg.cache_dir).expanduser()
     col = cfg.collect
@@ -389,6 +389,6 @@ def _tables(results, stats, vocab, n_desc, maps, render_s, cfg) -> dict:
 
 
 if __name__ == "__main__":
-    import tyro
+    from experiments import results
 
-    main(tyro.extras.overridable_config_cli(PRESETS))
+    main(results.preset_cli(PRESETS, "quick", __doc__))

@@ -85,4 +85,13 @@ def preset_cli(presets: Mapping[str, tuple[str, T]], default: str, description: 
     argv = list(sys.argv[1:] if args is None else args)
     if not argv or argv[0].startswith("-") and argv[0] not in ("-h", "--help"):
         argv = [default, *argv]
-    return tyro.extras.overridable_config_cli(dict(presets), description=description, args=argv)
+    return tyro.extras.overridable_config_cli(dict(presets), prog=_prog(), description=description,
+                                              args=argv)
+
+
+def _prog() -> str:
+    """`python -m experiments.x` for the running experiment module (not its file path)."""
+    main = sys.modules.get("__main__")
+    spec = getattr(main, "__spec__", None)
+    name = spec.name if spec is not None and spec.name else pathlib.Path(sys.argv[0]).stem
+    return f"python -m {name}"

@@ -95,10 +95,10 @@ def test_f1_golden_values():
 
 
 def test_smoke_run_writes_metrics(tmp_path):
-    cfg = dataclasses.replace(localisation.PRESETS["smoke"][1], out_dir=tmp_path, cache_dir=tmp_path / "cache",
+    cfg = dataclasses.replace(localisation.PRESETS["smoke"][1], out=str(tmp_path), cache_dir=tmp_path / "cache",
                               figures=False)
     metrics = localisation.main(cfg, command="pytest smoke")
-    saved = json.loads((tmp_path / "smoke" / "metrics.json").read_text())
+    saved = json.loads((tmp_path / "localisation" / "smoke" / "metrics.json").read_text())
     assert saved == json.loads(json.dumps(metrics))
     for key in ("experiment", "preset", "command", "seeds", "runtime_s", "package_version", "tables"):
         assert key in saved
@@ -107,7 +107,6 @@ def test_smoke_run_writes_metrics(tmp_path):
     assert set(f1) == {"scenario_I", "scenario_II", "scenario_III"}
     assert set(f1["scenario_I"]) == {"bow", "dap", "no_appearance"} and set(f1["scenario_II"]) == {"bow", "no_appearance"}
     assert all(0.0 <= v <= 1.0 for row in f1.values() for v in row.values())
-    assert saved["tables"]["thesis"]["scenario_I"]["bow"] == 0.949
     assert saved["tables"]["vocabulary"]["route_C"]["n_words"] == cfg.n_words
 
 

@@ -1,0 +1,62 @@
+"""experiments.reproduce: the comparison of a fresh run's metrics with the committed ones."""
+import copy
+import json
+import pathlib
+
+import pytest
+
+from experiments import reproduce
+
+RECORD = {"experiment": "x", "preset": "quick", "command": "python -m experiments.x",
+          "runtime_s": 12.0, "seeds": [0, 1],
+          "curves": {"d/GRU": {"f1_mean": [0.9, None], "f1_std": [0.1, 0.2],
+                               "blanked": [False, True]},
+                     "d/last_observed": {"f1_mean": [0.5, 0.4], "f1_std": [0.0, 0.1],
+                                         "blanked": [False, True]}},
+          "tables": {"steps_run": {"GRU": 700}, "timing_ms": {"GRU": {"step_ms": 3.0}},
+                     "beats": {"GRU": True}}}
+
+
+def test_identical_records_reproduce_and_costs_are_not_compared():
+    fresh = copy.deepcopy(RECORD)
+    fresh["runtime_s"], fresh["tables"]["timing_ms"]["GRU"]["step_ms"] = 99.0, 7.0
+    fresh["command"] = "python -m experiments.x quick --out /tmp"
+    assert reproduce.compare(RECORD, fresh) == []
+
+
+@pytest.mark.parametrize("path,value,named", [
+    (("curves", "d/GRU", "f1_mean", 0), 0.9 + 0.03, "curves/d/GRU/f1_mean/0"),
+    (("curves", "d/last_observed", "f1_mean", 1), 0.4 + 1e-3, "curves/d/last_observed/f1_mean/1"),
+    (("tables", "steps_run", "GRU"), 699, "tables/steps_run/GRU"),
+    (("tables", "beats", "GRU"), False, "tables/beats/GRU"),
+    (("curves", "d/GRU", "f1_mean", 1), 0.5, "curves/d/GRU/f1_mean/1"),
+])
+def test_a_difference_beyond_tolerance_is_named(path, value, named):
+    fresh = copy.deepcopy(RECORD)
+    node = fresh
+    for key in path[:-1]:
+        node = node[key]
+    node[path[-1]] = value
+    problems = reproduce.compare(RECORD, fresh)
+    assert len(problems) == 1 and problems[0].startswith(named + ":")
+
+
+def test_within_tolerance_and_missing_metrics():
+    fresh = copy.deepcopy(RECORD)
+    fresh["curves"]["d/GRU"]["f1_mean"][0] = 0.9 + 0.019  # trained-model F1: 0.02
+    assert reproduce.compare(RECORD, fresh) == []
+    del fresh["curves"]["d/last_observed"]
+    problems = reproduce.compare(RECORD, fresh)
+    assert problems and all("only in the committed run" in p for p in problems)
+
+
+def test_moving_sensor_smoke_reproduces_its_reference(tmp_path, smoke_ckpt_root):
+    """The smoke preset, rerun here, matches the reference committed under tests/."""
+    from experiments import moving_sensor
+
+    _, cfg = moving_sensor.PRESETS["smoke"]
+    cfg = cfg.__class__(**{**cfg.__dict__, "out": str(tmp_path / "r"),
+                           "ckpt_root": str(smoke_ckpt_root)})
+    fresh = moving_sensor.main(cfg)
+    reference = pathlib.Path(__file__).parent / "smoke_reference" / "moving_sensor.json"
+    assert reproduce.compare(json.loads(reference.read_text()), fresh) == []
