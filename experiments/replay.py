@@ -79,7 +79,7 @@ def replay(cfg: Config) -> dict:
     ego = np.asarray(rec.ego(), np.float32)
     ego[0] = 0.0
     shown = tracking.schedule(len(rec), cfg.shown, cfg.blanked)
-    probs, _ = dt.run(trained.cfg, trained.params, grids * shown[:, None, None, None],
+    probs, _ = dt.run(trained.cfg, trained.params, dt.blank_inputs(grids, shown),
                       ego if trained.cfg.ego_warp else None)
     probs = np.asarray(probs)
     f1 = np.asarray(metrics.frame_scores(probs, grids[..., 1], grids[..., 0]).f1)

@@ -182,7 +182,7 @@ def observations(data: dict, shown: np.ndarray) -> np.ndarray:
     """Tracker inputs `(N, T, H, W, 2)` float32 of a dataset, all zeros where the input is
     blanked (`shown (T,)` False), as the baselines take them."""
     obs = np.stack([data["visibility"], data["occupancy"]], -1).astype(np.float32)
-    return obs * shown[None, :, None, None, None]
+    return dt.blank_inputs(obs, np.asarray(shown))
 
 
 def memory_baselines(data: dict, shown: np.ndarray, cell_size: float,
@@ -280,29 +280,34 @@ def train_and_select(cfg, tcfg: dt.TrackerConfig, data: dict, shown: np.ndarray,
 
 
 def run_parallel(fn: Callable, tasks: list[tuple], jobs: int) -> list:
-    """`[fn(*task) for task in tasks]`, in up to `jobs` fresh processes of one XLA thread each
-    when `jobs > 1` (`fn` must be a module-level function and its arguments picklable).
+    """`[fn(*task) for task in tasks]`, in up to `jobs` fresh processes, each pinned to its own
+    core where the machine has enough (`fn` must be a module-level function and its arguments
+    picklable); in this process when `jobs <= 1`.
 
     The training experiments pass a function that trains one model into its checkpoint folder:
-    the main process then restores the finished runs instead of training them. A single XLA
-    thread per process runs a small convolutional network about as fast as two, so `jobs`
-    processes on `jobs` cores train `jobs` models at once."""
+    the main process then restores the finished runs instead of training them. XLA:CPU runs a
+    small convolutional network on one core about as fast as on two, so `jobs` processes on
+    `jobs` cores train `jobs` models at once."""
     if jobs <= 1 or len(tasks) <= 1:
         return [fn(*task) for task in tasks]
     import concurrent.futures
     import multiprocessing
 
-    flags = os.environ.get("XLA_FLAGS", "")
-    os.environ["XLA_FLAGS"] = (f"{flags} --xla_cpu_multi_thread_eigen=false "
-                               "intra_op_parallelism_threads=1").strip()
-    try:
-        with concurrent.futures.ProcessPoolExecutor(
-                min(jobs, len(tasks)), mp_context=multiprocessing.get_context("spawn")) as pool:
-            return list(pool.map(fn, *zip(*tasks)))
-    finally:
-        os.environ["XLA_FLAGS"] = flags
-        if not flags:
-            del os.environ["XLA_FLAGS"]
+    ctx = multiprocessing.get_context("spawn")
+    counter = ctx.Value("i", 0)
+    cores = sorted(os.sched_getaffinity(0))
+    with concurrent.futures.ProcessPoolExecutor(
+            min(jobs, len(tasks)), mp_context=ctx, initializer=_pin_worker,
+            initargs=(counter, cores)) as pool:
+        return list(pool.map(fn, *zip(*tasks)))
+
+
+def _pin_worker(counter, cores: list[int]) -> None:
+    """Worker initialiser: the next core of `cores` (round robin over the workers)."""
+    with counter.get_lock():
+        index = counter.value
+        counter.value += 1
+    os.sched_setaffinity(0, {cores[index % len(cores)]})
 
 
 def predict_probs(cfg: dt.TrackerConfig, params: dict, data: dict, shown: np.ndarray,

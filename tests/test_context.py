@@ -47,9 +47,15 @@ def test_table_6_2_characteristics():
 def test_context_models_step_with_right_shapes(name):
     cfg, params = _setup(name)
     state = dt.init_state(cfg, (2,))
-    new, prob = dt.step(cfg, params, state, _obs(jax.random.key(1), (2,)), layout=_layout(0))
+    obs = _obs(jax.random.key(1), (2,))
+    new, prob = dt.step(cfg, params, state, obs, layout=_layout(0))
     assert prob.shape == (2, *GRID) and [h.shape for h in new] == [(2, *GRID, 9)] * 2
-    assert bool(jnp.all(jnp.isfinite(prob)))
+    _, logits = dt.step_logits(cfg, params, state, obs, layout=_layout(0))
+    np.testing.assert_allclose(prob, jax.nn.sigmoid(logits), atol=1e-6)
+    # Static biases are learned per cell and ignore the layout; dynamic ones are generated from it.
+    other = dt.step(cfg, params, state, obs, layout=_layout(3))[1]
+    differs = float(jnp.abs(other - prob).max()) > 1e-6
+    assert differs == (name == "DynamicBiases")
 
 
 def test_dynamic_kernel_heads_are_scaled_by_one_fiftieth():

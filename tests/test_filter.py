@@ -104,7 +104,13 @@ def test_sequence_loss_is_finite_and_differentiable():
     batch = {"visibility": obs[..., 0], "occupancy": obs[..., 1], "shown": jnp.arange(6) < 3,
              "ego": jnp.zeros((2, 6, 3))}
     loss, grads = jax.value_and_grad(lambda p: dt.sequence_loss(cfg, p, batch)[0])(params)
-    assert np.isfinite(float(loss)) and 0.1 < float(loss) < 5.0
+    # The loss is the BCE of the filter run on the blanked inputs, over the visible cells of
+    # every frame (blanked ones included), computed here by hand in float64.
+    blanked = dt.blank_inputs(obs, batch["shown"])
+    logits = np.asarray(dt.run_logits(cfg, params, blanked, batch["ego"])[0], np.float64)
+    y, vis = np.asarray(obs[..., 1], np.float64), np.asarray(obs[..., 0]) > 0.5
+    bce = np.logaddexp(0.0, logits) - y * logits
+    assert float(loss) == pytest.approx(bce[vis].mean(), rel=1e-5)
     norms = [float(jnp.abs(g).sum()) for g in jax.tree_util.tree_leaves(grads)]
     assert all(np.isfinite(norms)) and sum(n > 0 for n in norms) == len(norms)
 
