@@ -6,6 +6,9 @@ path, shape, dtype and sha256 of every state leaf. Restoring walks the steps new
 whose record, arrays or checksums are damaged is reported by name and moved to `<dir>/damaged/`,
 and the next older step is tried; a step of another run or model is a clear error, never a
 fallback, and so is a folder with no usable step.
+
+In a multi-host run every process calls `save` and `restore` (orbax synchronises them); process 0
+alone writes the files and moves damaged steps aside.
 """
 from __future__ import annotations
 
@@ -32,7 +35,8 @@ class CheckpointError(ValueError):
 
 
 class CheckpointWarning(UserWarning):
-    """A damaged step was set aside, or a step was restored without verification."""
+    """A damaged step was set aside, a step was restored without verification, or a step
+    written on another device count was resumed."""
 
 
 class _Damaged(Exception):
@@ -128,7 +132,8 @@ class Checkpoints:
                                              f"not a folder")
                 break
         options = ocp.CheckpointManagerOptions(
-            create=True, preservation_policy=ocp.checkpoint_managers.LatestN(n=max_to_keep))
+            create=True, preservation_policy=ocp.checkpoint_managers.LatestN(n=max_to_keep),
+            multiprocessing_options=ocp.options.MultiprocessingOptions(primary_host=0))
         self.manager = ocp.CheckpointManager(self.directory, options=options)
         self.last_saved = self.manager.latest_step()
 
@@ -214,7 +219,7 @@ class Checkpoints:
     def _set_aside(self, damaged: list[str]) -> None:
         if not damaged:
             return
-        moved = []
+        moved, writer = [], jax.process_index() == 0
         for entry in damaged:
             step = entry.split(":", 1)[0]
             dest = self.directory / DAMAGED / step
@@ -222,9 +227,13 @@ class Checkpoints:
             while dest.exists():
                 k += 1
                 dest = self.directory / DAMAGED / f"{step}-{k}"
-            dest.parent.mkdir(exist_ok=True)
-            (self.directory / step).rename(dest)
+            if writer:
+                dest.parent.mkdir(exist_ok=True)
+                (self.directory / step).rename(dest)
             moved.append(f"step {entry} (moved to {dest})")
+        if jax.process_count() > 1:  # the others wait for process 0's moves
+            from jax.experimental import multihost_utils
+            multihost_utils.sync_global_devices("dtrack.checkpoints.set_aside")
         self.manager.reload()
         warnings.warn(f"damaged checkpoint in {self.directory}: " + "; ".join(moved)
                       + f"; resuming from step {self.manager.latest_step()}",

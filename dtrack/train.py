@@ -5,6 +5,12 @@ early stopping on the validation loss; orbax checkpoints from which an interrupt
 ends with params bit-identical to an uninterrupted one, because the batch and the PRNG key of every
 step are functions of `(seed, step)` alone.
 
+Data parallel: the batch of every step is split along its leading axis over a mesh of every
+device (`DataParallel`, all processes' devices in a multi-host run, each process making only its
+own rows), the params and optimiser state are replicated, and the gradient of the mean loss is
+then the mean over the global batch. One device is the same code path and bit-identical to a
+run without a mesh; see docs/distributed.md.
+
 Steps are counted from 1: "step k" is the k-th optimiser update, after which `state.step == k`;
 history entries, checkpoints and error messages all use this count. Checkpoints are verified on
 restore and tied to the run (see `dtrack.checkpoints` and docs/reliability.md).
@@ -19,13 +25,15 @@ import math
 import numbers
 import pathlib
 import time
-from typing import Any, Callable, Mapping
+import warnings
+from typing import Any, Callable, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
 from dtrack.checkpoints import CheckpointError, Checkpoints, CheckpointWarning  # noqa: F401
@@ -34,6 +42,8 @@ PyTree = Any
 LossFn = Callable[[PyTree, PyTree, jax.Array], tuple[jax.Array, dict[str, jax.Array]]]
 MakeBatch = Callable[[str, np.ndarray], PyTree]
 
+DATA_AXIS = "data"
+"""Mesh axis name of the batch dimension."""
 OPTIMIZERS = ("adagrad", "adam", "sgd")
 _RESERVED_METRICS = ("loss", "grad_norm")
 # Config fields that decide the trajectory: a checkpoint only resumes a run that agrees on them.
@@ -160,6 +170,75 @@ class FitResult:
     train_time: float = math.nan
     """Seconds of step loop over every call that built this run (resumes included), as
     recorded with the newest checkpoint and this call's loop."""
+    n_devices: int = 1
+    """Devices the batch of this call was split over (all processes' devices together)."""
+
+
+class DataParallel:
+    """The mesh `fit` trains on: one axis `DATA_AXIS` over `devices` (all of `jax.devices()`,
+    i.e. every process's, by default), ordered by process so that each process owns one
+    contiguous block of a batch's rows. Batches are split along their leading axis; the
+    training state is replicated."""
+
+    def __init__(self, devices: Sequence[jax.Device] | None = None):
+        devices = sorted(jax.devices() if devices is None else devices,
+                         key=lambda d: (d.process_index, d.id))
+        if not devices:
+            raise ValueError("devices must hold at least one device, got none")
+        self.mesh = Mesh(np.array(devices), (DATA_AXIS,))
+        self.replicated = NamedSharding(self.mesh, PartitionSpec())
+        self.split = NamedSharding(self.mesh, PartitionSpec(DATA_AXIS))
+        self.n_devices = len(devices)
+        self.n_processes = len({d.process_index for d in devices})
+
+    def check_batch_size(self, batch_size: int) -> None:
+        """ValueError unless `batch_size` splits evenly over the devices."""
+        if batch_size % self.n_devices:
+            raise ValueError(f"batch_size must be divisible by the device count "
+                             f"({self.n_devices}), got batch_size={batch_size}; pick a multiple "
+                             f"of {self.n_devices} or fewer devices")
+
+    def replicate(self, tree: PyTree) -> PyTree:
+        """`tree` copied to every device of the mesh."""
+        return jax.device_put(tree, self.replicated)
+
+    def rows(self, n: int) -> slice:
+        """The rows of an `n`-example batch that this process's devices hold (all of them with
+        one process); `n` must be divisible by the device count."""
+        if self.n_processes == 1:
+            return slice(0, n)
+        spans = [idx[0].indices(n)[:2]
+                 for idx in self.split.addressable_devices_indices_map((n,)).values()]
+        start, stop = min(a for a, _ in spans), max(b for _, b in spans)
+        assert stop - start == sum(b - a for a, b in spans), spans  # contiguous by construction
+        return slice(start, stop)
+
+    def batch(self, make_batch: MakeBatch, split: str, indices: np.ndarray,
+              local: PyTree | None = None) -> PyTree:
+        """The device batch of examples `indices`: split over the devices when their number
+        divides it, else replicated (a short last validation batch). Each process calls
+        `make_batch` on its own rows only; `local` is that host batch when already made."""
+        n = len(indices)
+        if n % self.n_devices:
+            return self.replicate(make_batch(split, indices) if local is None else local)
+        mine = indices if self.n_processes == 1 else indices[self.rows(n)]
+        return self.place(make_batch(split, mine) if local is None else local, n, len(mine))
+
+    def place(self, host: PyTree, n: int, n_local: int) -> PyTree:
+        """Device arrays of a host batch of this process's `n_local` rows of `n`: every leaf
+        whose leading axis has length `n_local` is split over the devices, the others (shared
+        by all examples, e.g. a schedule) are replicated."""
+
+        def leaf(x):
+            shape = np.shape(x)
+            if not shape or shape[0] != n_local:
+                return jax.device_put(x, self.replicated)
+            if self.n_processes == 1:
+                return jax.device_put(x, self.split)
+            return jax.make_array_from_process_local_data(self.split, np.asarray(x),
+                                                          (n, *shape[1:]))
+
+        return jax.tree.map(leaf, host)
 
 
 class CountingJit:
@@ -232,20 +311,26 @@ def _strong_copy(x) -> jax.Array:
 
 
 def init_state(params: PyTree, tx: optax.GradientTransformation, seed: int,
-               log_names: tuple[str, ...]) -> TrainState:
-    """Fresh state at step 0; `log_names` are the scalar metrics summed per log window."""
+               log_names: tuple[str, ...], parallel: DataParallel | None = None) -> TrainState:
+    """Fresh state at step 0, replicated over `parallel`'s mesh when given (as `fit` does);
+    `log_names` are the scalar metrics summed per log window."""
     params = jax.tree.map(_strong_copy, params)
-    return TrainState(
+    state = TrainState(
         step=_i32(0), params=params, opt_state=tx.init(params), key=_keys(seed)[0],
         best_params=jax.tree.map(jnp.copy, params), best_val=_f32(jnp.inf), best_step=_i32(0),
         evals_since_best=_i32(0), log_sums={name: _f32(0) for name in log_names},
         log_count=_i32(0), bad_step=_i32(0), bad_loss=_f32(0), bad_grad_norm=_f32(0),
     )
+    return state if parallel is None else parallel.replicate(state)
 
 
-def make_train_step(loss_fn: LossFn, tx: optax.GradientTransformation,
-                    log_every: int) -> CountingJit:
+def make_train_step(loss_fn: LossFn, tx: optax.GradientTransformation, log_every: int,
+                    parallel: DataParallel | None = None) -> CountingJit:
     """`train_step(state, batch) -> (state, metrics)`, jitted with the state donated.
+
+    Its outputs are replicated over `parallel`'s mesh (all devices by default); the batch comes
+    split over it (`DataParallel.batch`), so `loss_fn`'s mean, and the gradient, are over the
+    global batch, XLA inserting the cross-device reduction.
 
     The PRNG key of `loss_fn` is derived inside from `(state.key, state.step)`, so the step
     needs no key argument and a resumed run draws the same keys. Non-finite loss or gradients
@@ -275,7 +360,8 @@ def make_train_step(loss_fn: LossFn, tx: optax.GradientTransformation,
         )
         return state, metrics
 
-    return CountingJit(train_step, donate_argnums=0)
+    parallel = parallel or DataParallel()
+    return CountingJit(train_step, donate_argnums=0, out_shardings=parallel.replicated)
 
 
 def _record_eval(state: TrainState, val_loss: jax.Array) -> TrainState:
@@ -291,15 +377,19 @@ def _record_eval(state: TrainState, val_loss: jax.Array) -> TrainState:
 
 
 def evaluate(eval_step: Callable, params: PyTree, make_batch: MakeBatch, n_val: int,
-             batch_size: int, key: jax.Array) -> jax.Array:
+             batch_size: int, key: jax.Array, parallel: DataParallel | None = None) -> jax.Array:
     """Mean validation loss over examples `0..n_val-1`, batch losses weighted by batch size.
 
-    Returns a device scalar (no host sync); the last batch may be smaller (one more compile).
+    Batches are split over `parallel`'s mesh (all devices by default) when the device count
+    divides them, else replicated. Returns a replicated device scalar (no host sync); the last
+    batch may be smaller (one more compile).
     """
-    total = jnp.zeros((), jnp.float32)
+    parallel = parallel or DataParallel()
+    total = parallel.replicate(jnp.zeros((), jnp.float32))
     for i, start in enumerate(range(0, n_val, batch_size)):
         indices = np.arange(start, min(start + batch_size, n_val))
-        loss = eval_step(params, make_batch("val", indices), jax.random.fold_in(key, i))
+        batch = parallel.batch(make_batch, "val", indices)
+        loss = eval_step(params, batch, jax.random.fold_in(key, i))
         total = total + loss.astype(jnp.float32) * len(indices)
     return total / n_val
 
@@ -387,6 +477,7 @@ def fit(
     desc: str = "fit",
     val_batch_size: int | None = None,
     fingerprint: Mapping[str, Any] | None = None,
+    devices: Sequence[jax.Device] | None = None,
 ) -> FitResult:
     """Train `init_params` on `loss_fn`, resuming from `ckpt_dir` if it holds a checkpoint.
 
@@ -407,6 +498,11 @@ def fit(
       fingerprint: what identifies the run beyond `cfg` and the sizes, which `fit` cannot see
         (data seed and identity, schedule, model config): JSON values by name, stored with the
         checkpoints; resuming under another fingerprint is a ValueError naming the field.
+      devices: the devices the batch is split over (`DataParallel`), all of `jax.devices()`
+        by default, every process's in a multi-host run (`jax.distributed.initialize`), where
+        each process makes only its own rows of each batch. The count is recorded with the
+        checkpoints; resuming under another count warns (the trajectory then agrees to float
+        rounding, not bit for bit). The returned params are this process's local copy.
 
     Raises:
       FloatingPointError: a training loss or gradient, or a validation loss, is non-finite; the
@@ -414,7 +510,8 @@ def fit(
         at the end; nothing after the bad step is checkpointed. Also raised, with the window, when
         a log window's mean loss or gradient norm exceeds `cfg.max_loss_ratio` /
         `cfg.max_grad_ratio` times the first step's (divergence that stays finite).
-      ValueError: invalid arguments; a checkpoint from a run with other settings, fingerprint or
+      ValueError: invalid arguments (a batch_size the device count does not divide among
+        them); a checkpoint from a run with other settings, fingerprint or
         model, or past `cfg.steps`; `CheckpointError` (a ValueError) when every checkpoint step
         is damaged. A damaged newest step is set aside with a `CheckpointWarning` and the newest
         good one restored.
@@ -425,9 +522,14 @@ def fit(
         raise TypeError("loss_fn and make_batch must be callables")
     _check_init_params(init_params)
     val_batch_size = val_batch_size or cfg.batch_size
+    parallel = DataParallel(devices)
+    parallel.check_batch_size(cfg.batch_size)
     tx = make_optimizer(cfg)
     first_batch = make_batch("train", batch_indices(cfg.seed, 1, n_train, cfg.batch_size))
     log_names = _log_names(loss_fn, init_params, first_batch)
+    # One process makes the whole first batch: it is step 1's. Several make their own rows.
+    first_batch = (parallel.place(first_batch, cfg.batch_size, cfg.batch_size)
+                   if parallel.n_processes == 1 else None)
     make_init = functools.partial(init_state, tx=tx, seed=cfg.seed, log_names=log_names)
     run_id = {k: _json_number(getattr(cfg, k)) for k in _TRAJECTORY_FIELDS}
     run_id.update(n_train=int(n_train), n_val=int(n_val), val_batch_size=int(val_batch_size),
@@ -437,22 +539,41 @@ def fit(
     ckpts = Checkpoints(ckpt_dir, cfg.max_to_keep) if ckpt_dir is not None else None
     guard, damaged = None, ()
     try:
-        abstract = jax.eval_shape(make_init, init_params)
+        abstract = jax.tree.map(
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=parallel.replicated),
+            jax.eval_shape(make_init, init_params))
         restored = ckpts.restore(abstract, run_id, cfg.steps) if ckpts else None
         if restored is None:
-            state, resumed_from, earlier = make_init(init_params), 0, 0.0
+            state, resumed_from, earlier = make_init(init_params, parallel=parallel), 0, 0.0
         else:
             state, history, resumed_from = restored.state, restored.record["history"], restored.step
             guard, damaged, first_batch = _guard_of(restored.record), restored.damaged, None
             earlier = float(restored.record.get("train_time_s", 0.0))
+            _warn_device_count(restored, parallel.n_devices, ckpts.directory)
         loop = _Loop(cfg, loss_fn, tx, make_batch, n_train, n_val, val_batch_size, ckpts,
-                     history, run_id, progress, guard, earlier, desc)
+                     history, run_id, progress, guard, earlier, desc, parallel)
         state, stopped_early = loop.run(state, first_batch)
     finally:
         if ckpts:
             ckpts.close()
     result = _result(state, history, n_val, stopped_early, resumed_from, start_time, loop.traces)
-    return dataclasses.replace(result, damaged_checkpoints=damaged, train_time=loop.train_time)
+    if parallel.n_processes > 1:  # a local copy, usable with this process's own arrays
+        result = dataclasses.replace(result, params=jax.tree.map(
+            lambda x: x.addressable_data(0), result.params))
+    return dataclasses.replace(result, damaged_checkpoints=damaged, train_time=loop.train_time,
+                               n_devices=parallel.n_devices)
+
+
+def _warn_device_count(restored, n_devices: int, where) -> None:
+    """Warn when the checkpoint was written by a run on another device count (records without
+    a count predate data parallelism: one device)."""
+    saved = int(restored.record.get("n_devices", 1))
+    if saved != n_devices:
+        warnings.warn(
+            f"checkpoint step {restored.step} in {where} was written by a run on {saved} "
+            f"device(s), this run has {n_devices}: it resumes with the same batches and keys, but "
+            f"the gradient reductions differ, so it matches an uninterrupted run to float "
+            f"rounding, not bit for bit", CheckpointWarning, stacklevel=3)
 
 
 def _guard_of(record: dict) -> dict | None:
@@ -471,16 +592,18 @@ class _Loop:
     """The step loop of `fit`: train, log, validate, checkpoint, with host syncs only there."""
 
     def __init__(self, cfg, loss_fn, tx, make_batch, n_train, n_val, val_batch_size, ckpts,
-                 history, run_id, progress, guard, earlier_time=0.0, desc="fit"):
-        self.desc = desc
+                 history, run_id, progress, guard, earlier_time=0.0, desc="fit", parallel=None):
+        self.desc, self.parallel = desc, parallel or DataParallel()
         self.cfg, self.make_batch, self.n_train, self.n_val = cfg, make_batch, n_train, n_val
         self.earlier_time, self.start = earlier_time, time.perf_counter()
         self.val_batch_size, self.ckpts, self.history = val_batch_size, ckpts, history
         self.run_id, self.progress = run_id, progress
         self.guard, self.first_metrics = guard, None  # the guard's reference, once it is read
-        self.train_step = make_train_step(loss_fn, tx, cfg.log_every)
-        self.eval_step = CountingJit(functools.partial(_loss_only, loss_fn))
-        self.record_eval = jax.jit(_record_eval, donate_argnums=0)
+        self.train_step = make_train_step(loss_fn, tx, cfg.log_every, self.parallel)
+        replicated = self.parallel.replicated
+        self.eval_step = CountingJit(functools.partial(_loss_only, loss_fn),
+                                     out_shardings=replicated)
+        self.record_eval = jax.jit(_record_eval, donate_argnums=0, out_shardings=replicated)
         self.eval_key = _keys(cfg.seed)[1]
         self.postfix = {}
 
@@ -498,8 +621,9 @@ class _Loop:
             batch = first_batch
             while step < cfg.steps and not stopped:
                 if batch is None:
-                    batch = self.make_batch(
-                        "train", batch_indices(cfg.seed, step + 1, self.n_train, cfg.batch_size))
+                    batch = self.parallel.batch(
+                        self.make_batch, "train",
+                        batch_indices(cfg.seed, step + 1, self.n_train, cfg.batch_size))
                 state, metrics = self.train_step(state, batch)
                 if self.guard is None and self.first_metrics is None:
                     self.first_metrics = (step + 1, metrics["loss"], metrics["grad_norm"])
@@ -542,7 +666,7 @@ class _Loop:
 
     def _validate(self, state, step):
         val = evaluate(self.eval_step, state.params, self.make_batch, self.n_val,
-                       self.val_batch_size, self.eval_key)
+                       self.val_batch_size, self.eval_key, self.parallel)
         state = self.record_eval(state, val)
         val, since = (x.item() for x in jax.device_get((val, state.evals_since_best)))
         if not math.isfinite(val):
@@ -598,8 +722,12 @@ class _Loop:
 
     def _save(self, step, state):
         if self.ckpts is not None:
+            # Every process takes part (orbax synchronises them); process 0 alone writes.
+            # The device count is not part of the run's identity: resuming on another warns.
             self.ckpts.save(step, state, {"run": self.run_id, "history": self.history,
-                                          "guard": self.guard, "train_time_s": self.train_time})
+                                          "guard": self.guard, "train_time_s": self.train_time,
+                                          "n_devices": self.parallel.n_devices,
+                                          "n_processes": self.parallel.n_processes})
 
 
 def _json_number(value):

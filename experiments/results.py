@@ -61,6 +61,9 @@ def curve(f1_mean, f1_std, blanked) -> dict:
 def write_metrics(out_dir: pathlib.Path, *, experiment: str, preset: str, seeds, runtime_s: float,
                   curves: dict | None = None, tables: dict | None = None, config=None,
                   extra: dict | None = None, command: str | None = None) -> pathlib.Path:
+    path = out_dir / "metrics.json"
+    if not is_writer():  # process 0 of a multi-host run writes the results
+        return path
     out_dir.mkdir(parents=True, exist_ok=True)
     record = {"experiment": experiment, "preset": preset,
               "command": command or command_line(), "seeds": list(seeds),
@@ -70,7 +73,6 @@ def write_metrics(out_dir: pathlib.Path, *, experiment: str, preset: str, seeds,
         record["config"] = dataclasses.asdict(config)
     if extra:
         record.update(extra)
-    path = out_dir / "metrics.json"
     path.write_text(json.dumps(_clean(record), indent=1) + "\n")
     return path
 
@@ -80,13 +82,26 @@ def preset_cli(presets: Mapping[str, tuple[str, T]], default: str, description: 
     """`python -m experiments.x [PRESET] [--field value ...]`; PRESET defaults to `default`.
 
     Every field of the preset's config can be overridden on the command line; `--help` lists them
-    with their docstrings and units.
+    with their docstrings and units. A training CLI (a config with `tracking.OptimiserFields`)
+    joins its multi-host run here, right after parsing and before any JAX computation
+    (`tracking.init_distributed`).
     """
     argv = list(sys.argv[1:] if args is None else args)
     if not argv or argv[0].startswith("-") and argv[0] not in ("-h", "--help"):
         argv = [default, *argv]
-    return tyro.extras.overridable_config_cli(dict(presets), prog=_prog(), description=description,
-                                              args=argv)
+    cfg = tyro.extras.overridable_config_cli(dict(presets), prog=_prog(), description=description,
+                                             args=argv)
+    from experiments import tracking  # lazily: results itself needs no JAX
+    if isinstance(cfg, tracking.OptimiserFields):
+        tracking.init_distributed(cfg)
+    return cfg
+
+
+def is_writer() -> bool:
+    """True in the process that writes results: process 0 of a multi-host run (every process
+    computes the same results), the only process otherwise."""
+    jax = sys.modules.get("jax")
+    return jax is None or jax.process_index() == 0
 
 
 def _prog() -> str:

@@ -55,8 +55,16 @@ class OptimiserFields:
     """Root folder of the training checkpoints (resume by rerunning the same command)."""
     progress: bool = True
     """Show a progress bar with loss and ETA."""
+    coordinator: str | None = None
+    """Multi-host training: 'host:port' of process 0's coordinator (or JAX_COORDINATOR_ADDRESS);
+    every process runs the same command and trains its shard of each batch (docs/distributed.md)."""
+    num_processes: int | None = None
+    """Multi-host training: processes in the run (or JAX_NUM_PROCESSES)."""
+    process_id: int | None = None
+    """Multi-host training: this process's index, 0 to num_processes - 1 (or JAX_PROCESS_ID)."""
 
     def __post_init__(self):
+        distributed_settings(self)  # the flags' values, checked at parse time
         for name in ("steps", "batch_size", "eval_every", "ckpt_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got "
@@ -79,6 +87,63 @@ class OptimiserFields:
                                  grad_clip=self.grad_clip, eval_every=self.eval_every,
                                  patience=self.patience, ckpt_every=self.ckpt_every,
                                  log_every=min(50, self.eval_every), seed=seed)
+
+
+DISTRIBUTED_ENV = {"coordinator": "JAX_COORDINATOR_ADDRESS", "num_processes": "JAX_NUM_PROCESSES",
+                   "process_id": "JAX_PROCESS_ID"}
+"""The environment variable each multi-host field falls back to."""
+
+
+def distributed_settings(cfg) -> dict | None:
+    """`{coordinator, num_processes, process_id}` of a multi-host run from `cfg`'s fields, else
+    from the environment (`DISTRIBUTED_ENV`); None for a single-process run. ValueError naming
+    the flag (or variable) when they are incomplete or out of range."""
+    values, source = {}, {}
+    for field, var in DISTRIBUTED_ENV.items():
+        value = getattr(cfg, field, None)
+        source[field] = flag(field)
+        if value is None and os.environ.get(var):
+            value, source[field] = os.environ[var], var
+            if field != "coordinator":
+                try:
+                    value = int(value)
+                except ValueError:
+                    raise ValueError(f"{var} must be an integer, got {value!r}") from None
+        values[field] = value
+    if all(v is None for v in values.values()):
+        return None
+    missing = [f"{flag(f)} (or {DISTRIBUTED_ENV[f]})" for f, v in values.items() if v is None]
+    if missing:
+        raise ValueError(f"multi-host training needs --coordinator, --num-processes and "
+                         f"--process-id together; missing {', '.join(missing)}")
+    host, _, port = str(values["coordinator"]).rpartition(":")
+    if not host or not port.isdigit():
+        raise ValueError(f"{source['coordinator']} must be 'host:port', got "
+                         f"{values['coordinator']!r}")
+    n, k = values["num_processes"], values["process_id"]
+    if n < 1:
+        raise ValueError(f"{source['num_processes']} must be >= 1, got {n}")
+    if not 0 <= k < n:
+        raise ValueError(f"{source['process_id']} must be in 0..{n - 1} "
+                         f"({source['num_processes']}={n}), got {k}")
+    if getattr(cfg, "jobs", 1) > 1:
+        raise ValueError(f"--jobs must be 1 in a multi-host run (every process trains every "
+                         f"model together), got {cfg.jobs}")
+    return values
+
+
+def init_distributed(cfg) -> bool:
+    """Join the multi-host run `cfg` (or the environment) describes, once, before any JAX
+    computation: `jax.distributed.initialize`, after which `jax.devices()` holds every
+    process's devices and `dtrack.train.fit` splits each batch over them. `results.preset_cli`
+    calls it for every training CLI. Returns True in a multi-host run."""
+    settings = distributed_settings(cfg)
+    if settings is None:
+        return False
+    if not jax.distributed.is_initialized():
+        jax.distributed.initialize(settings["coordinator"], settings["num_processes"],
+                                   settings["process_id"])
+    return True
 
 
 def flag(field: str) -> str:
