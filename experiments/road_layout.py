@@ -4,14 +4,14 @@ fresh sequences of the training layouts. Reproduces Fig 6.15/6.16 (F1 mean +-1 s
 shown / 17 blanked), the Static Biases overfitting of Fig 6.18 (test versus train layouts) and
 qualitative TP/FP/FN sequences over the layout (Fig 6.10, 6.11).
 
-    python -m experiments.road_layout            # 'quick' preset (about 75 min on 2 CPU cores)
+    python -m experiments.road_layout            # 'quick' preset (about 30 min on 2 CPU cores)
     python -m experiments.road_layout smoke      # seconds; used by the tests
     python -m experiments.road_layout paper      # thesis scale (GPU advised)
     python -m experiments.road_layout quick --steps 400 --runs 3   # override any field
 
 `quick` differs from `paper` (the thesis) in: one run per model instead of three, 20-frame
 sequences (one 3 shown / 17 blanked period, the span the thesis plots) instead of 40 (two
-periods), 408 / 128 train / test sequences instead of 2040 / 400, Adam 5e-3 with batch 1 for 1000
+periods), 408 / 128 train / test sequences instead of 2040 / 400, Adam 5e-3 with batch 1 for 500
 steps instead of Adagrad 0.01 with batch 1 to convergence. Models, grid, simulator and schedule
 are the thesis's. Both layout sources (RoadLayouts and the Helsinki OSM stand-in) and all four
 models run in one command, two models at a time (`--jobs`).
@@ -140,10 +140,10 @@ PRESETS = {
                      osm_n_train_eval=4, osm_layers=1, features=2, kernel=3, steps=2,
                      batch_size=2, eval_every=2, ckpt_every=2, examples=("test_0",),
                      progress=False)),
-    "quick": ("Default, about 75 min on 2 CPU cores: RoadLayouts and OSM, one run per model, "
-              "20-frame sequences, Adam, 1000 steps, two models at a time.",
+    "quick": ("Default, about 30 min on 2 CPU cores: RoadLayouts and OSM, one run per model, "
+              "20-frame sequences, Adam, 500 steps, two models at a time.",
               Config(preset="quick", runs=1, n_train=408, n_val=34,
-                     n_test=128, n_train_eval=102, seq_len=20, steps=1000, batch_size=1,
+                     n_test=128, n_train_eval=102, seq_len=20, steps=500, batch_size=1,
                      optimizer="adam", learning_rate=5e-3, grad_clip=1.0, eval_every=100,
                      patience=4, ckpt_every=100, jobs=2, **_QUICK_OSM)),
     "paper": ("Thesis scale: 2040/400 RoadLayouts and 6684/1671 OSM sequences of 40 frames, "
