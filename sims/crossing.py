@@ -28,6 +28,7 @@ from flax import struct
 
 from sims import geometry
 from sims.geometry import GridConfig
+from sims.keys import split_keys
 from sims.lidar import LidarConfig, Scene, rasterise, scan, unoccluded
 from sims.moving_sensor import DYNAMIC, STATIC, Sequence
 
@@ -310,10 +311,7 @@ def sample_batch(keys, cfg: CrossingConfig, params: CrossingParams) -> Sequence:
 
 def dataset_keys(seed: int, split: str, n: int):
     """Keys `(n, 2)` of items 0..n-1 of `split` ('train', 'test' or 'episodes')."""
-    if split not in _SPLITS:
-        raise ValueError(f"split must be one of {sorted(_SPLITS)}, got {split!r}")
-    base = jax.random.fold_in(jax.random.PRNGKey(seed), _SPLITS[split])
-    return jax.vmap(lambda k: jax.random.fold_in(base, k))(jnp.arange(n))
+    return split_keys(seed, split, n, _SPLITS)
 
 
 @functools.partial(jax.jit, static_argnums=(1, 3))

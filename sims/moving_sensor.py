@@ -39,6 +39,7 @@ from flax import struct
 
 from sims import geometry
 from sims.geometry import GridConfig
+from sims.keys import split_keys
 from sims.lidar import LidarConfig, Scene, rasterise, scan, unoccluded
 
 _SPLITS = {"train": 0, "test": 1}
@@ -333,7 +334,4 @@ def sample_batch(keys, cfg: MovingSensorConfig, params: MovingSensorParams) -> S
 
 def dataset_keys(seed: int, split: str, n: int):
     """Keys `(n, 2)` of sequences 0..n-1 of `split` ('train' or 'test') of the dataset `seed`."""
-    if split not in _SPLITS:
-        raise ValueError(f"split must be one of {sorted(_SPLITS)}, got {split!r}")
-    base = jax.random.fold_in(jax.random.PRNGKey(seed), _SPLITS[split])
-    return jax.vmap(lambda k: jax.random.fold_in(base, k))(jnp.arange(n))
+    return split_keys(seed, split, n, _SPLITS)
