@@ -49,9 +49,10 @@ def head_channels(cfg: TrackerConfig) -> tuple[int, ...]:
 
 
 def init_layout_net(key: jax.Array, cfg: TrackerConfig) -> Params:
-    """Trunk convolutions `(k, k, F_in, F)` with zero biases, and one 1x1 head per layer, all
-    Glorot-initialised. The Dynamic Kernels heads' biases start as one shared Glorot kernel per
-    map; their weights are scaled by `cfg.dynamic_init_scale` (1/50) when applied (see top)."""
+    """Trunk convolutions `(k, k, F_in, F)` (Glorot, zero biases) and one 1x1 head per layer:
+    zero for Dynamic Biases, Glorot for Dynamic Kernels, whose heads' biases start as one shared
+    Glorot kernel per map and whose weights are scaled by `cfg.dynamic_init_scale` (1/50) when
+    applied (see top)."""
     keys = jax.random.split(key, cfg.layout_depth + len(cfg.layers))
     f, k = cfg.layout_features, cfg.layout_kernel
     trunk, cin = [], cfg.layout_channels
@@ -64,8 +65,9 @@ def init_layout_net(key: jax.Array, cfg: TrackerConfig) -> Params:
         if cfg.dynamic == "kernels":  # shared kernel in the bias (see top)
             heads.append({"w": _glorot(kw, 1, cin, c),
                           "b": _shared_kernels(kb, spec.kernel, spec.features)})
-        else:
-            heads.append({"w": _glorot(kw, 1, cin, c), "b": jnp.zeros((c,), jnp.float32)})
+        else:  # Dynamic Biases start as the Baseline (see top)
+            heads.append({"w": jnp.zeros((1, 1, cin, c), jnp.float32),
+                          "b": jnp.zeros((c,), jnp.float32)})
     return {"trunk": trunk, "heads": heads}
 
 

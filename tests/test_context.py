@@ -14,9 +14,16 @@ GRID = (10, 11)
 
 
 @functools.cache
-def _setup(name):
+def _setup(name, trained=False):
+    """Config and initial parameters; `trained` gives the Dynamic Biases heads (zero at
+    initialisation) random weights, as training would, so the layout reaches the filter."""
     cfg = build(name, grid_shape=GRID, cell_size=1.0)
-    return cfg, jax.jit(dt.init_params, static_argnums=1)(jax.random.key(0), cfg)
+    params = jax.jit(dt.init_params, static_argnums=1)(jax.random.key(0), cfg)
+    if trained and cfg.dynamic == "biases":
+        heads = [dict(h, w=0.3 * jax.random.normal(jax.random.key(i + 7), h["w"].shape))
+                 for i, h in enumerate(params["layout_net"]["heads"])]
+        params = {**params, "layout_net": {**params["layout_net"], "heads": heads}}
+    return cfg, params
 
 
 def _obs(key, lead):
@@ -45,7 +52,7 @@ def test_table_6_2_characteristics():
 
 @pytest.mark.parametrize("name", ["StaticBiases", "DynamicBiases"])  # others: tests below
 def test_context_models_step_with_right_shapes(name):
-    cfg, params = _setup(name)
+    cfg, params = _setup(name, trained=True)
     state = dt.init_state(cfg, (2,))
     obs = _obs(jax.random.key(1), (2,))
     new, prob = dt.step(cfg, params, state, obs, layout=_layout(0))
@@ -59,16 +66,13 @@ def test_context_models_step_with_right_shapes(name):
 
 
 def test_dynamic_kernel_heads_are_scaled_by_one_fiftieth():
-    """The heads' weights are Glorot like any other (same fan-in as the biases head) and the
-    layout-dependent kernel part is those weights times 1/50, so gradients reach them 50x
+    """The heads' weights are Glorot like any other and the layout-dependent kernel part is those weights times 1/50, so gradients reach them 50x
     smaller too."""
     from dtrack.layout_net import layout_context
     cfg, p = _setup("DynamicKernels")
-    _, pb = _setup("DynamicBiases")
-    ratio = float(jnp.std(p["layout_net"]["heads"][0]["w"])
-                  / jnp.std(pb["layout_net"]["heads"][0]["w"]))
-    # Same fan-in; the kernel head has 225 outputs against 27, so Glorot alone gives sqrt(...).
-    assert ratio == pytest.approx(np.sqrt((16 + 27) / (16 + 225)), rel=0.1)
+    # Glorot uniform for a 1x1 head with 16 inputs and 225 outputs: std sqrt(6 / 241) / sqrt(3).
+    assert float(jnp.std(p["layout_net"]["heads"][0]["w"])) == pytest.approx(
+        np.sqrt(6 / (16 + 225)) / np.sqrt(3), rel=0.1)
     layout = _layout(0)
     shared = p["layout_net"]["heads"][0]["b"].reshape(25, 9)
     varying = layout_context(p["layout_net"], layout, cfg)[0]["kernels"] - shared
@@ -99,13 +103,32 @@ def test_scan_equals_step_loop_and_layout_matters():
         loop.append(p)
     np.testing.assert_allclose(probs, jnp.stack(loop), atol=1e-5)
     for name in ("DynamicBiases", "DynamicKernels"):
-        cfg, params = _setup(name)
+        cfg, params = _setup(name, trained=True)
         a = dt.run_logits(cfg, params, obs, layout=_layout(1))[0]
         b = dt.run_logits(cfg, params, obs, layout=_layout(2))[0]
         assert float(jnp.abs(a - b).max()) > 1e-6, name
     cfg, params = _setup("Baseline")  # ignores the layout
     np.testing.assert_array_equal(dt.run(cfg, params, obs, layout=_layout(1))[0],
                                   dt.run(cfg, params, obs)[0])
+
+
+def test_dynamic_biases_start_as_the_baseline():
+    """Zero heads: at initialisation the layout changes nothing and the generated biases are 0,
+    so the model is the Baseline with the same GRU weights; the heads still get a gradient."""
+    from dtrack.layout_net import layout_context
+    cfg, params = _setup("DynamicBiases")
+    ctx = layout_context(params["layout_net"], _layout(1), cfg)
+    assert all(float(jnp.abs(c[k]).max()) == 0.0 for c in ctx for k in ("b_gates", "b_cand"))
+    obs = jnp.stack([_obs(jax.random.fold_in(jax.random.key(3), t), ()) for t in range(3)])
+    np.testing.assert_array_equal(dt.run_logits(cfg, params, obs, layout=_layout(1))[0],
+                                  dt.run_logits(cfg, params, obs, layout=_layout(2))[0])
+    net = params["layout_net"]
+
+    def total_bias(heads):
+        return sum(jnp.sum(c["b_cand"]) + jnp.sum(c["b_gates"]) for c in
+                   layout_context({**net, "heads": heads}, _layout(1), cfg))
+    grad = jax.grad(total_bias)(net["heads"])[0]["w"]
+    assert float(jnp.abs(grad).max()) > 0
 
 
 def test_layout_errors():
