@@ -1,6 +1,7 @@
 """The thesis's figure types, shared by the tracking experiments: F1-versus-time curves with
-+-1 std bands and the blanked span shaded (Fig 4.8, 5.12, 5.15, 6.15), and qualitative sequences
-coloured TP / FP / FN (Fig 5.13, 5.16, 6.10)."""
+their +-1 std (bands, or error bars when many curves share a plot) and the blanked span shaded
+(Fig 4.8, 5.12, 5.15, 6.15), and qualitative sequences coloured TP / FP / FN (Fig 5.13, 5.16,
+6.10)."""
 from __future__ import annotations
 
 import pathlib
@@ -34,17 +35,28 @@ def _shade_blanked(ax, blanked: np.ndarray) -> None:
 
 
 def plot_f1_curves(path: pathlib.Path, curves: dict[str, dict], title: str,
-                   ylabel: str = "F1 (visible cells)", xlabel: str = "time step") -> None:
-    """curves: label -> {'f1_mean', 'f1_std', 'blanked'} (the metrics.json entry)."""
+                   ylabel: str = "F1 (visible cells)", xlabel: str = "time step",
+                   max_bands: int = 3) -> None:
+    """curves: label -> {'f1_mean', 'f1_std', 'blanked'} (the metrics.json entry).
+
+    Up to `max_bands` curves show their +-1 std as shaded bands; with more, overlapping bands
+    would merge into one area that hides the differences (Fig 4.8 has seven curves), so each
+    curve shows its spread as error bars, shifted sideways a little per curve."""
     fig, ax = plt.subplots(figsize=(6, 4))
+    bands = len(curves) <= max_bands
+    dodge = 0.0 if bands else 0.5 / len(curves)
     blanked = None
-    for label, c in curves.items():
+    for i, (label, c) in enumerate(curves.items()):
         m, s = np.asarray(c["f1_mean"], float), np.asarray(c["f1_std"], float)
         s = np.nan_to_num(s)
-        t = np.arange(1, len(m) + 1)
-        (line,) = ax.plot(t, m, marker="o", ms=3, label=label)
-        ax.fill_between(t, np.clip(m - s, 0, 1), np.clip(m + s, 0, 1), color=line.get_color(),
-                        alpha=0.2)
+        t = np.arange(1, len(m) + 1) + dodge * (i - (len(curves) - 1) / 2)
+        lo, hi = np.clip(m - s, 0, 1), np.clip(m + s, 0, 1)
+        if bands:
+            (line,) = ax.plot(t, m, marker="o", ms=3, label=label)
+            ax.fill_between(t, lo, hi, color=line.get_color(), alpha=0.2)
+        else:
+            ax.errorbar(t, m, yerr=[m - lo, hi - m], marker="o", ms=3, lw=1.2, elinewidth=0.7,
+                        capsize=1.5, label=label)
         blanked = c["blanked"]
     if blanked is not None:
         _shade_blanked(ax, blanked)
@@ -95,8 +107,8 @@ def plot_sequence(path: pathlib.Path, *, visibility: np.ndarray, occupancy: np.n
     for c, t in enumerate(steps):
         ax = axes[0, c]
         _draw_input(ax, visibility[t], occupancy[t], shown[t])
-        ax.set_title(f"t={t + 1}\ndx={ego[t, 0]:+.2f} d\u03b8={np.degrees(ego[t, 2]):+.0f}\u00b0",
-                     fontsize=7)
+        turn = np.degrees(ego[t, 2])
+        ax.set_title(f"t={t + 1}\ndx={ego[t, 0]:+.2f} m d\u03b8={turn:+.0f}\u00b0", fontsize=7)
         for r, (name, codes) in enumerate(outcomes.items(), start=1):
             axes[r, c].imshow(codes[t], cmap=_OUTCOME_CMAP, vmin=-0.5, vmax=4.5,
                               interpolation="nearest")

@@ -66,8 +66,8 @@ def test_context_models_step_with_right_shapes(name):
 
 
 def test_dynamic_kernel_heads_are_scaled_by_one_fiftieth():
-    """The heads' weights are Glorot like any other and the layout-dependent kernel part is those weights times 1/50, so gradients reach them 50x
-    smaller too."""
+    """The heads' weights are Glorot like any other and the layout-dependent kernel part is
+    those weights times 1/50, so gradients reach them 50x smaller too."""
     from dtrack.layout_net import layout_context
     cfg, p = _setup("DynamicKernels")
     # Glorot uniform for a 1x1 head with 16 inputs and 225 outputs: std sqrt(6 / 241) / sqrt(3).
