@@ -118,9 +118,9 @@ def make_datasets(cfg: Config, dataset: int) -> dict[str, dict]:
     chunk = min(64, max(cfg.n_train, cfg.n_val, cfg.n_test))  # one shape: one compilation
     train_keys = ms.dataset_keys(cfg.data_seed, "train", cfg.n_train + cfg.n_val)
     test_keys = ms.dataset_keys(cfg.data_seed, "test", cfg.n_test)
-    return {"train": tracking.materialise(sample, train_keys[:cfg.n_train], chunk),
-            "val": tracking.materialise(sample, train_keys[cfg.n_train:], chunk),
-            "test": tracking.materialise(sample, test_keys, chunk)}
+    return {"train": tracking.materialise(sample, train_keys[:cfg.n_train], chunk=chunk),
+            "val": tracking.materialise(sample, train_keys[cfg.n_train:], chunk=chunk),
+            "test": tracking.materialise(sample, test_keys, chunk=chunk)}
 
 
 def evaluate(cfg: Config, tcfg: dt.TrackerConfig, params: dict, test: dict):

@@ -176,10 +176,10 @@ def make_datasets(cfg: Config) -> dict[str, dict]:
     sample = lambda keys: cr.sample_batch(keys, cfg.sim, cfg.world)
     chunk = min(32, max(cfg.n_train, cfg.n_val, cfg.n_test))
     train_keys = cr.dataset_keys(cfg.data_seed, "train", cfg.n_train + cfg.n_val)
-    return {"train": tracking.materialise(sample, train_keys[:cfg.n_train], chunk),
-            "val": tracking.materialise(sample, train_keys[cfg.n_train:], chunk),
+    return {"train": tracking.materialise(sample, train_keys[:cfg.n_train], chunk=chunk),
+            "val": tracking.materialise(sample, train_keys[cfg.n_train:], chunk=chunk),
             "test": tracking.materialise(sample, cr.dataset_keys(cfg.data_seed, "test",
-                                                                 cfg.n_test), chunk)}
+                                                                 cfg.n_test), chunk=chunk)}
 
 
 def train_ensemble(cfg: Config, data: dict):

@@ -172,7 +172,7 @@ class Layouts:
 def layouts_of(cfg: Config, name: str) -> Layouts:
     if name == "roadlayouts":
         sim, params = cfg.sim, rl.RoadLayoutsParams()
-        return Layouts(name, sim.grid.shape, 1.0, 2, 2, cfg.shown_mask, None,
+        return Layouts(name, sim.grid.shape, sim.grid.cell_size, 2, 2, cfg.shown_mask, None,
                        lambda k, i: rl.sample_batch(k, i, sim, params),
                        lambda seed, split, n: rl.dataset(seed, split, n, sim),
                        {"train": cfg.n_train, "val": cfg.n_val, "train_eval": cfg.n_train_eval,
@@ -204,13 +204,9 @@ def make_datasets(cfg: Config, lay: Layouts, chunk: int = 32) -> dict[str, dict]
     and test sequences on the test layouts, as compact host arrays (`tracking.materialise`
     always runs the simulator on `chunk` sequences, so it compiles once)."""
 
-    def sample(keys_ids):
-        return lay.sample(keys_ids[:, :2].astype(np.uint32), keys_ids[:, 2])
-
     def split(name, n):
         keys, ids = lay.dataset(cfg.data_seed, name, n)
-        both = np.concatenate([np.asarray(keys, np.int64), np.asarray(ids)[:, None]], 1)
-        return tracking.materialise(sample, both, chunk=chunk)
+        return tracking.materialise(lay.sample, keys, np.asarray(ids), chunk=chunk)
 
     c = lay.counts
     fit = split("train", c["train"] + c["val"] + c["train_eval"])

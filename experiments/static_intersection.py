@@ -205,7 +205,7 @@ def _sample(cfg: Config, keys: jax.Array) -> types.SimpleNamespace:
 
 def _materialise(cfg: Config, keys: jax.Array, chunk: int) -> dict[str, np.ndarray]:
     """Compact host arrays of the sequences of `keys`, with `ego` zeros (the sensor is static)."""
-    data = tracking.materialise(lambda k: _sample(cfg, k), keys, chunk)
+    data = tracking.materialise(lambda k: _sample(cfg, k), keys, chunk=chunk)
     data["ego"] = np.zeros((*data["visibility"].shape[:2], 3), np.float32)
     return data
 

@@ -211,15 +211,16 @@ def padded_chunks(n: int, chunk: int):
         yield np.concatenate([idx, np.full(chunk - len(idx), idx[-1])]), len(idx)
 
 
-def materialise(sample: Callable[[jax.Array], object], keys: jax.Array,
+def materialise(sample: Callable[..., object], *inputs: np.ndarray,
                 chunk: int = 64) -> dict[str, np.ndarray]:
-    """Run a vmapped simulator `sample(keys) -> Sequence` over `keys` (N, ...) in chunks of
-    exactly `chunk` keys (the last padded, so the simulator compiles once) and keep the grids as
-    uint8 (class maps int8) host arrays. Each sequence depends on its own key only, so the
+    """Run a vmapped simulator `sample(*inputs) -> Sequence` over `inputs` (arrays of one
+    leading length N: the keys, and the layout ids where the simulator takes them) in chunks of
+    exactly `chunk` rows (the last padded, so the simulator compiles once) and keep the grids as
+    uint8 (class maps int8) host arrays. Each sequence depends on its own row only, so the
     padding changes no value."""
     parts: dict[str, list] = {}
-    for idx, real in padded_chunks(keys.shape[0], chunk):
-        seq = sample(keys[idx])
+    for idx, real in padded_chunks(np.shape(inputs[0])[0], chunk):
+        seq = sample(*(x[idx] for x in inputs))
         for name in (*UINT8_FIELDS, *INT8_FIELDS, "ego", "poses", "layout_id"):
             if hasattr(seq, name):
                 value = np.asarray(getattr(seq, name))[:real]
