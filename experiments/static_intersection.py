@@ -28,7 +28,6 @@ import functools
 import json
 import pathlib
 import time
-import types
 from dataclasses import dataclass
 
 import jax
@@ -195,19 +194,10 @@ PRESETS = {
 
 
 # ----------------------------------------------------------------------------- data
-def _sample(cfg: Config, keys: jax.Array) -> types.SimpleNamespace:
-    """The junction's sequences under the `experiments.tracking` field names (`visibility`,
-    `occupancy`, `unoccluded`) plus the labels `dynamic` and `classes` (sims.intersection codes)."""
-    seq = si.sample_batch(keys, cfg.sim, cfg.sim_params)
-    return types.SimpleNamespace(visibility=seq.visible, occupancy=seq.occupied,
-                                 unoccluded=seq.target, dynamic=seq.dynamic, classes=seq.classes)
-
-
 def _materialise(cfg: Config, keys: jax.Array, chunk: int) -> dict[str, np.ndarray]:
-    """Compact host arrays of the sequences of `keys`, with `ego` zeros (the sensor is static)."""
-    data = tracking.materialise(lambda k: _sample(cfg, k), keys, chunk=chunk)
-    data["ego"] = np.zeros((*data["visibility"].shape[:2], 3), np.float32)
-    return data
+    """Compact host arrays of the junction's sequences of `keys`."""
+    return tracking.materialise(lambda k: si.sample_batch(k, cfg.sim, cfg.sim_params), keys,
+                                chunk=chunk)
 
 
 @functools.lru_cache(maxsize=2)

@@ -63,16 +63,16 @@ at the junction centre, X north, Y east, heading clockwise from north, docs/conv
   and vehicles outside, then the traffic runs `burn_in_steps` (30 s) before the first recorded
   frame, so frame 0 is busy. With the defaults about 29 pedestrians, 5 cyclists, 8 cars and one
   bus are on the map at any time, a few of each in the grid.
-- Ground truth: a cell of `target` is occupied when its centre lies within `truth_margin` cells of
+- Ground truth: a cell of `unoccluded` is occupied when its centre lies within `truth_margin` cells of
   an object's footprint (circle or rectangle, building blocks included). Like lidar.py's rule this
   is cell-centric, so it can differ from the scan by one boundary cell: a return lies on the
   footprint's boundary and, with pure centre inclusion (margin 0), only ~47% of the cells holding
   a return have their centre inside; a margin of half a cell diagonal (0.707) puts all of them in
-  `target` but adds a one-cell rim the laser never marks (1.6% of visible free cells are then
-  `target`). The default 0.5 sits between: with an ideal laser ~96-98% of observed occupied
-  cells are `target`, 0.7% of visible free cells are, and objects grow by at most one cell.
+  `unoccluded` but adds a one-cell rim the laser never marks (1.6% of visible free cells are then
+  `unoccluded`). The default 0.5 sits between: with an ideal laser ~96-98% of observed occupied
+  cells are `unoccluded`, 0.7% of visible free cells are, and objects grow by at most one cell.
   Labels come from the same covers (the highest class wins where shapes overlap), so
-  `classes > 0` exactly where `target`.
+  `classes > 0` exactly where `unoccluded`.
 - `dynamic` marks the cells of agents faster than `moving_speed` (0.25 m/s); stopped cars and
   standing pedestrians are static, as in the thesis.
 - Laser: a real single-echo scanner, not an ideal ray caster (`sims.lidar.imperfect`, drawn per
@@ -108,6 +108,7 @@ from flax import struct
 
 from sims import geometry
 from sims.geometry import GridConfig
+from sims.keys import split_keys
 from sims.lidar import LidarConfig, Scene, imperfect, rasterise, scan_with_hits
 
 # Class labels of `classes` (per cell) and of agent kinds.
@@ -255,10 +256,10 @@ class State:
 class Frame:
     """What one step records; `Sequence` stacks these over time."""
 
-    visible: jax.Array  # (H, W) float32 in {0, 1}
-    occupied: jax.Array  # (H, W) float32 in {0, 1}, observed returns
-    target: jax.Array  # (H, W) float32 in {0, 1}, unoccluded occupancy
-    classes: jax.Array  # (H, W) int32 in BACKGROUND..VEHICLE, > 0 exactly where target
+    visibility: jax.Array  # (H, W) float32 in {0, 1}
+    occupancy: jax.Array  # (H, W) float32 in {0, 1}, observed returns
+    unoccluded: jax.Array  # (H, W) float32 in {0, 1}, unoccluded occupancy
+    classes: jax.Array  # (H, W) int32 in BACKGROUND..VEHICLE, > 0 exactly where unoccluded
     dynamic: jax.Array  # (H, W) float32 in {0, 1}, cells of moving agents
     agent_xy: jax.Array  # (N, 2) float32 agent centres, sensor frame
     agent_heading: jax.Array  # (N,) float32 agent headings, sensor frame
@@ -271,9 +272,9 @@ class Frame:
 class Sequence:
     """One rollout; a batch adds a leading B axis to every field."""
 
-    visible: jax.Array  # (T, H, W) float32
-    occupied: jax.Array  # (T, H, W) float32
-    target: jax.Array  # (T, H, W) float32
+    visibility: jax.Array  # (T, H, W) float32
+    occupancy: jax.Array  # (T, H, W) float32
+    unoccluded: jax.Array  # (T, H, W) float32
     classes: jax.Array  # (T, H, W) int32
     dynamic: jax.Array  # (T, H, W) float32
     agent_xy: jax.Array  # (T, N, 2) float32
@@ -282,6 +283,7 @@ class Sequence:
     agent_valid: jax.Array  # (T, N) bool
     ns_green: jax.Array  # (T,) bool
     agent_kind: jax.Array  # (N,) int32 in PED..BUS
+    ego: jax.Array  # (T, 3) float32, zeros (static sensor)
 
 
 def _table(cfg: IntersectionConfig, values):
@@ -593,7 +595,7 @@ def observe(state: State, cfg: IntersectionConfig, params: IntersectionParams,
     shape_moving = jnp.concatenate([moving[rect], jnp.zeros(len(blocks), bool), moving[ped],
                                     jnp.zeros(len(poles), bool)])
     target, classes, dynamic = _labels(cover, jnp.asarray(shape_class), shape_moving)
-    return Frame(visible=visible, occupied=occupied, target=target, classes=classes,
+    return Frame(visibility=visible, occupancy=occupied, unoccluded=target, classes=classes,
                  dynamic=dynamic.astype(jnp.float32), agent_xy=geometry.to_local(pose, xy),
                  agent_heading=geometry.wrap_angle(heading - pose[2]),
                  agent_speed=jnp.where(state.active, state.v, 0.0), agent_valid=state.active,
@@ -620,7 +622,8 @@ def rollout(key, cfg: IntersectionConfig, params: IntersectionParams) -> Sequenc
         return step(jax.random.fold_in(k_steps, t), s, cfg, params)
 
     _, frames = jax.lax.scan(body, state, jnp.arange(cfg.seq_len))
-    return Sequence(**vars(frames), agent_kind=jnp.asarray(cfg.kinds))
+    return Sequence(**vars(frames), agent_kind=jnp.asarray(cfg.kinds),
+                    ego=jnp.zeros((cfg.seq_len, 3), jnp.float32))
 
 
 @functools.partial(jax.jit, static_argnums=1)
@@ -632,7 +635,4 @@ def sample_batch(keys, cfg: IntersectionConfig, params: IntersectionParams) -> S
 def dataset_keys(seed: int, split: str, n: int):
     """Keys `(n, 2)` of sequences 0..n-1 of `split` ('train', 'val' or 'test') of dataset `seed`;
     the splits never share a key."""
-    if split not in _SPLITS:
-        raise ValueError(f"split must be one of {sorted(_SPLITS)}, got {split!r}")
-    base = jax.random.fold_in(jax.random.PRNGKey(seed), _SPLITS[split])
-    return jax.vmap(lambda k: jax.random.fold_in(base, k))(jnp.arange(n))
+    return split_keys(seed, split, n, _SPLITS)

@@ -44,11 +44,13 @@ from flax import struct
 
 from sims import geometry, lane_graph
 from sims.geometry import GridConfig
+from sims.keys import split_keys
 from sims.lidar import LidarConfig
 from sims.road_layouts import Sequence, rollout_on
 
 VERSION = 1
 _SPLITS = {"train": 0, "test": 1}
+_KEY_SPLITS = {k: 10 + v for k, v in _SPLITS.items()}  # the keys' fold-in index of a split
 _HIGHWAYS = ("motorway", "trunk", "primary", "secondary", "tertiary", "unclassified",
              "residential", "service", "living_street", "motorway_link", "trunk_link",
              "primary_link", "secondary_link", "tertiary_link")
@@ -416,10 +418,7 @@ def sample_batch(keys, indices, cfg: OsmConfig, params: OsmParams) -> Sequence:
 def dataset(seed: int, split: str, n: int, cfg: OsmConfig = OsmConfig()):
     """Keys `(n, 2)` and reference-frame indices `(n,)` of sequences 0..n-1 of `split`, cycling
     over a seeded shuffle of the split's reference frames."""
-    if split not in _SPLITS:
-        raise ValueError(f"split must be one of {sorted(_SPLITS)}, got {split!r}")
+    keys = split_keys(seed, split, n, _KEY_SPLITS)  # validates split
     frames = np.nonzero(build(cfg).split == _SPLITS[split])[0]
     order = np.random.default_rng(seed + 17 * _SPLITS[split]).permutation(frames)
-    base = jax.random.fold_in(jax.random.PRNGKey(seed), 10 + _SPLITS[split])
-    keys = jax.vmap(lambda k: jax.random.fold_in(base, k))(jnp.arange(n))
     return keys, order[np.arange(n) % len(order)]

@@ -34,6 +34,7 @@ from flax import struct
 
 from sims import lane_graph
 from sims.geometry import GridConfig, cell_centres
+from sims.keys import split_keys
 from sims.lidar import LidarConfig, Scene, rasterise, scan, unoccluded
 
 _SPLITS = {"train": 0, "test": 1}
@@ -295,9 +296,6 @@ def split_layouts(split: str, cfg: RoadLayoutsConfig = RoadLayoutsConfig()) -> n
 def dataset(seed: int, split: str, n: int, cfg: RoadLayoutsConfig = RoadLayoutsConfig()):
     """Keys `(n, 2)` and layout ids `(n,)` of sequences 0..n-1 of `split`, spread equally over
     the split's layouts (thesis: 2040 train / 400 test)."""
-    if split not in _SPLITS:
-        raise ValueError(f"split must be one of {sorted(_SPLITS)}, got {split!r}")
-    base = jax.random.fold_in(jax.random.PRNGKey(seed), _SPLITS[split])
-    keys = jax.vmap(lambda k: jax.random.fold_in(base, k))(jnp.arange(n))
+    keys = split_keys(seed, split, n, _SPLITS)
     ids = split_layouts(split, cfg)
     return keys, ids[np.arange(n) % len(ids)]

@@ -40,7 +40,7 @@ def test_defaults_are_the_thesis_sensor_and_grid():
 
 def test_shapes_and_dtypes(batch):
     b, t, n, g = N_SEQ, CFG.seq_len, CFG.n_agents, CFG.grid_size
-    for name in ("visible", "occupied", "target", "dynamic"):
+    for name in ("visibility", "occupancy", "unoccluded", "dynamic"):
         arr = getattr(batch, name)
         assert arr.shape == (b, t, g, g) and arr.dtype == np.float32, name
         assert set(np.unique(arr)) <= {0.0, 1.0}, name
@@ -54,7 +54,7 @@ def test_same_key_same_sequence_and_keys_differ(keys, batch):
     again = jax.tree.map(np.asarray, it.sample_batch(keys, CFG, PARAMS))
     for a, b in zip(jax.tree.leaves(batch), jax.tree.leaves(again)):
         np.testing.assert_array_equal(a, b)
-    assert not np.array_equal(batch.occupied[0], batch.occupied[1])
+    assert not np.array_equal(batch.occupancy[0], batch.occupancy[1])
     assert not np.array_equal(batch.agent_xy[0], batch.agent_xy[1])
 
 
@@ -68,12 +68,12 @@ def test_dataset_keys_splits_never_share():
 
 
 def test_labels_consistent_with_occupancy(batch):
-    occupied_truth = batch.target == 1
+    occupied_truth = batch.unoccluded == 1
     np.testing.assert_array_equal(batch.classes > it.BACKGROUND, occupied_truth)
     assert batch.classes.min() >= it.BACKGROUND and batch.classes.max() <= it.VEHICLE
     dyn = batch.dynamic == 1
     assert np.all(occupied_truth[dyn]) and np.all(batch.classes[dyn] >= it.PEDESTRIAN)
-    assert np.all(batch.occupied <= batch.visible)  # a return is always seen
+    assert np.all(batch.occupancy <= batch.visibility)  # a return is always seen
     # Temporarily static agents exist: agent cells that are not dynamic.
     assert np.any((batch.classes >= it.PEDESTRIAN) & ~dyn)
 
@@ -96,10 +96,10 @@ def _dilate(target):
 
 def test_observed_returns_lie_on_objects(batch, ideal_batch):
     def rates(b):
-        hits = b.occupied == 1
-        free = (b.visible == 1) & ~hits
+        hits = b.occupancy == 1
+        free = (b.visibility == 1) & ~hits
         assert hits.sum() > 1000
-        return (_dilate(b.target)[hits] == 1).mean(), (b.target[free] == 1).mean()
+        return (_dilate(b.unoccluded)[hits] == 1).mean(), (b.unoccluded[free] == 1).mean()
     on, through = rates(ideal_batch)
     # An ideal laser: every return's cell is on an object or on its one-cell rim (a surface
     # point's cell may have its centre just outside), free space where there is none.
@@ -116,12 +116,12 @@ def test_ideal_params_draw_no_artefacts_and_the_default_laser_does():
     observe = jax.jit(it.observe, static_argnums=1)
     key = jax.random.PRNGKey(5)
     ideal = it.IntersectionParams.ideal()
-    np.testing.assert_array_equal(np.asarray(observe(state, CFG, ideal, key).occupied),
-                                  np.asarray(observe(state, CFG, ideal).occupied))
+    np.testing.assert_array_equal(np.asarray(observe(state, CFG, ideal, key).occupancy),
+                                  np.asarray(observe(state, CFG, ideal).occupancy))
     ideal_laser = PARAMS.replace(range_noise=0.0, drop_vehicle=0.0, drop_other=0.0, p_mixed=0.0)
     real, clean = observe(state, CFG, PARAMS, key), observe(state, CFG, ideal_laser, key)
-    assert not np.array_equal(np.asarray(real.occupied), np.asarray(clean.occupied))
-    np.testing.assert_array_equal(np.asarray(real.target), np.asarray(clean.target))
+    assert not np.array_equal(np.asarray(real.occupancy), np.asarray(clean.occupancy))
+    np.testing.assert_array_equal(np.asarray(real.unoccluded), np.asarray(clean.unoccluded))
 
 
 def test_agent_sizes_vary_within_their_class_ranges():
@@ -164,9 +164,9 @@ def test_nothing_visible_outside_the_field_of_view_and_the_shadows_are_unobserve
     beam = np.round((np.arctan2(xy[..., 1], xy[..., 0]) - lidar.first_rad) / lidar.step_rad)
     outside = (beam < 0) | (beam > lidar.n_beams - 1)
     assert outside.sum() > 100
-    assert np.all(batch.visible[..., outside] == 0)
+    assert np.all(batch.visibility[..., outside] == 0)
     inside = ~outside & (np.hypot(xy[..., 0], xy[..., 1]) > 2 * CFG.cell_size)
-    unobserved = (batch.visible == 0)[..., inside].mean()
+    unobserved = (batch.visibility == 0)[..., inside].mean()
     assert 0.02 < unobserved < 0.9
 
 
@@ -274,9 +274,9 @@ def test_bus_occludes_pedestrian():
     ped_cells = np.asarray(hidden.classes) == it.PEDESTRIAN
     assert ped_cells.sum() >= 3
     np.testing.assert_array_equal(np.asarray(alone.classes) == it.PEDESTRIAN, ped_cells)
-    assert np.asarray(alone.occupied)[ped_cells].sum() >= 1  # seen without the bus
-    assert np.all(np.asarray(hidden.visible)[ped_cells] == 0)  # hidden behind it
-    assert np.all(np.asarray(hidden.target)[ped_cells] == 1)
+    assert np.asarray(alone.occupancy)[ped_cells].sum() >= 1  # seen without the bus
+    assert np.all(np.asarray(hidden.visibility)[ped_cells] == 0)  # hidden behind it
+    assert np.all(np.asarray(hidden.unoccluded)[ped_cells] == 1)
     bus_cells = np.asarray(hidden.classes) == it.VEHICLE
-    assert np.asarray(hidden.occupied)[bus_cells].sum() >= 3
-    assert np.asarray(hidden.visible).sum() < np.asarray(alone.visible).sum()
+    assert np.asarray(hidden.occupancy)[bus_cells].sum() >= 3
+    assert np.asarray(hidden.visibility).sum() < np.asarray(alone.visibility).sum()
