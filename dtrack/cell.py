@@ -165,3 +165,39 @@ def decode(params: Params, hs: tuple[jax.Array, ...], cfg: TrackerConfig) -> jax
 
 def count_params(params: Params) -> int:
     return int(sum(x.size for x in jax.tree_util.tree_leaves(params)))
+
+
+# ----------------------------------------------------------------------------- cost model
+def network_convolutions(tcfg: TrackerConfig, batch: int) -> dict:
+    """The convolutions of one filter step (Dynamic Kernels' per-pixel kernels aside): name ->
+    (input shape, kernel shape, dilation). The cost model of the benchmarks' FLOP floor."""
+    hw, out, c_in = tcfg.grid_shape, {}, tcfg.input_channels
+    if tcfg.encoder_features:
+        k = tcfg.encoder_kernel
+        out["encoder"] = ((batch, *hw, c_in), (k, k, c_in, tcfg.encoder_features), 1)
+        c_in = tcfg.encoder_features
+    for l, s in enumerate(tcfg.layers):
+        shape = (batch, *hw, c_in + s.features)
+        for part, c_out in (("gates", 2 * s.features), ("cand", s.features)):
+            if s.kind == "rnn" and part == "cand":
+                continue
+            c = s.features if s.kind == "rnn" else c_out
+            out[f"L{l} {part} {c_in + s.features}->{c} {s.kernel}x{s.kernel} d{s.dilation}"] = (
+                shape, (s.kernel, s.kernel, c_in + s.features, c), s.dilation)
+        c_in = s.features
+    k = tcfg.decoder_kernel
+    out[f"decoder {tcfg.decoder_features}->1 {k}x{k}"] = (
+        (batch, *hw, tcfg.decoder_features), (k, k, tcfg.decoder_features, 1), 1)
+    return out
+
+
+def conv_flops(x_shape, w_shape) -> float:
+    """Multiply-adds x 2 of a 'same' convolution."""
+    return 2.0 * math.prod(x_shape[:-1]) * math.prod(w_shape)
+
+
+def training_flops(tcfg: TrackerConfig, batch: int, seq_len: int) -> float:
+    """Convolution FLOPs of one training step: 3 x the forward's (the backward pass has an
+    input- and a weight-gradient convolution per convolution)."""
+    per_step = sum(conv_flops(x, w) for x, w, _ in network_convolutions(tcfg, batch).values())
+    return 3.0 * seq_len * per_step

@@ -42,13 +42,15 @@ from jax import lax
 
 from dtrack import cell as _cell
 from dtrack.configs import CONTEXT_NAMES, NAMES, TrackerConfig, build
+from dtrack.tracing import CountingJit
 from dtrack.warp import warp as _warp
 
 State = tuple  # per layer (..., H, W, C_l)
 
 __all__ = ["NAMES", "CONTEXT_NAMES", "TrackerConfig", "build", "init_params", "init_state", "step",
            "step_logits", "run", "run_logits", "run_hidden", "predict", "blank_inputs",
-           "sequence_loss", "count_params", "debug_checks", "set_debug_checks"]
+           "batch_inputs", "sequence_loss", "count_params", "debug_checks", "set_debug_checks",
+           "trace_counts"]
 
 
 def init_params(key: jax.Array, cfg: TrackerConfig) -> dict:
@@ -324,8 +326,15 @@ def _run(cfg: TrackerConfig, params: dict, state: State, obs: jax.Array,
     return (*(jnp.moveaxis(y, 0, t_axis) for y in ys), state)
 
 
-_step_jit = jax.jit(_step, static_argnums=0)
-_run_jit = jax.jit(_run, static_argnums=(0, 5, 7))
+_step_jit = CountingJit(_step, static_argnums=0)
+_run_jit = CountingJit(_run, static_argnums=(0, 5, 7))
+
+
+def trace_counts() -> dict[str, int]:
+    """How often `step` and the sequence functions (`run`, `run_logits`, `run_hidden`) have
+    been traced, i.e. compiled, in this process: one per new config, shape or dtype; new values
+    of the same ones reuse the program."""
+    return {"step": _step_jit.traces, "run": _run_jit.traces}
 
 
 # ----------------------------------------------------------------------------- public API
@@ -422,9 +431,21 @@ def predict(cfg: TrackerConfig, params: dict, state: State, n_steps: int, ego=No
     return probs
 
 
-def blank_inputs(obs: jax.Array, shown: jax.Array) -> jax.Array:
-    """Zero the inputs of the steps where `shown` (T,) is False; obs `(..., T, H, W, C)`."""
-    return obs * shown.astype(obs.dtype)[:, None, None, None]
+def blank_inputs(obs: jax.Array, shown: jax.Array, keep: jax.Array | None = None) -> jax.Array:
+    """Zero the inputs of the steps where `shown` (T,) is False; obs `(..., T, H, W, C)`.
+    With `keep` `(T, H, W)` bool, the cells where it is True stay as observed at blanked steps
+    too (the OSM schedule keeps a 5-cell border visible)."""
+    mask = shown[:, None, None]
+    if keep is not None:
+        mask = jnp.logical_or(mask, keep)
+    return obs * jnp.broadcast_to(mask[..., None], jnp.shape(obs)).astype(obs.dtype)
+
+
+def batch_inputs(batch: dict) -> jax.Array:
+    """The filter's inputs `(B, T, H, W, 2)` of a training batch (see `sequence_loss`), blanked
+    on its schedule."""
+    obs = jnp.stack([batch["visibility"], batch["occupancy"]], -1)
+    return blank_inputs(obs, batch["shown"], batch.get("keep"))
 
 
 def sequence_loss(cfg: TrackerConfig, params: dict, batch: dict,
@@ -444,13 +465,7 @@ def sequence_loss(cfg: TrackerConfig, params: dict, batch: dict,
     from dtrack.losses import masked_bce
 
     vis, occ = batch["visibility"], batch["occupancy"]
-    obs = jnp.stack([vis, occ], -1)
-    shown = batch["shown"]
-    if "keep" in batch:  # per-cell schedule: shown everywhere, or only on the kept border
-        shown = jnp.logical_or(shown[:, None, None], batch["keep"])[..., None]
-        obs = obs * shown.astype(obs.dtype)
-    else:
-        obs = blank_inputs(obs, shown)
+    obs = batch_inputs(batch)
     state = init_state(cfg, vis.shape[:-3])
     ego = batch.get("ego") if cfg.ego_warp else None
     logits, _ = _run(cfg, params, state, obs, ego, unroll, batch.get("layout"))

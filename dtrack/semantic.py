@@ -190,21 +190,11 @@ def loss_mask(head: HeadConfig, batch: dict, occupancy_logits: jax.Array) -> jax
     return mask & (occupancy_logits > 0) if head.mask == "predicted" else mask
 
 
-def _inputs(batch: dict) -> jax.Array:
-    """Tracker inputs with the blanking schedule of `dt.sequence_loss`."""
-    obs = jnp.stack([batch["visibility"], batch["occupancy"]], -1)
-    shown = batch["shown"]
-    if "keep" in batch:
-        shown = jnp.logical_or(shown[:, None, None], batch["keep"])[..., None]
-        return obs * shown.astype(obs.dtype)
-    return dt.blank_inputs(obs, shown)
-
-
 def tracker_outputs(cfg: TrackerConfig, tracker: dict, batch: dict) -> tuple[jax.Array, jax.Array]:
     """Run the tracker on the batch schedule: `(occupancy logits (B, T, H, W), hidden states
     (B, T, H, W, sum C_l))`. Jittable; with a frozen tracker a caller may store them in the batch
     as 'occupancy_logits' and 'hidden' to skip the tracker at every step."""
-    obs = _inputs(batch)
+    obs = dt.batch_inputs(batch)
     state = dt.init_state(cfg, obs.shape[:-4])
     ego = batch.get("ego") if cfg.ego_warp else None
     logits, hidden, _ = dt.run_hidden(cfg, tracker, obs, ego, state, batch.get("layout"))

@@ -37,6 +37,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
 from dtrack.checkpoints import CheckpointError, Checkpoints, CheckpointWarning  # noqa: F401
+from dtrack.tracing import CountingJit
 
 PyTree = Any
 LossFn = Callable[[PyTree, PyTree, jax.Array], tuple[jax.Array, dict[str, jax.Array]]]
@@ -239,23 +240,6 @@ class DataParallel:
                                                           (n, *shape[1:]))
 
         return jax.tree.map(leaf, host)
-
-
-class CountingJit:
-    """`jax.jit(fn, **jit_kwargs)` that counts how often JAX traces `fn`, i.e. compiles it."""
-
-    def __init__(self, fn: Callable, **jit_kwargs):
-        self.traces = 0
-        functools.update_wrapper(self, fn)
-
-        def traced(*args):
-            self.traces += 1
-            return fn(*args)
-
-        self._jitted = jax.jit(traced, **jit_kwargs)
-
-    def __call__(self, *args):
-        return self._jitted(*args)
 
 
 def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:

@@ -50,13 +50,16 @@ import optax
 
 from dtrack import cell, conv, semantic
 from dtrack import filter as dt
+from dtrack.cell import conv_flops, network_convolutions, training_flops
 from dtrack.configs import with_features
 from experiments import results, tracking
-from experiments.moving_sensor import PRESETS as MS_PRESETS
-from experiments.moving_sensor import tracker_config
 from sims import moving_sensor as ms
 
 EXPERIMENT = "benchmark_tracking"
+
+
+# size: (GRU maps per layer, kernel) of GRU3_VO in experiments.moving_sensor's preset of that name
+SIZES = {"smoke": (4, 3), "quick": (8, 5), "paper": (16, 7)}
 
 
 @dataclass(frozen=True)
@@ -64,7 +67,7 @@ class Config:
     preset: str = "quick"
     """Results go to <out>/benchmark_tracking/<preset>/."""
     sizes: tuple[str, ...] = ("quick", "paper")
-    """Model sizes (presets of experiments.moving_sensor) to measure."""
+    """Model sizes to measure (`SIZES`: the networks of experiments.moving_sensor's presets)."""
     batch_size: int = 4
     """Sequences per training step."""
     seq_len: int = 20
@@ -92,6 +95,13 @@ class Config:
     out: str = "results"
     """Root folder of the results."""
 
+    def __post_init__(self):
+        for name in ("sizes", "scan_lax_sizes"):
+            bad = set(getattr(self, name)) - set(SIZES)
+            if bad:
+                raise ValueError(f"--{name.replace('_', '-')} must name sizes in {sorted(SIZES)}, "
+                                 f"got {sorted(bad)}")
+
 
 PRESETS = {
     "smoke": ("Seconds: tiny sizes.", Config(preset="smoke", sizes=("smoke",), batch_size=1,
@@ -101,6 +111,14 @@ PRESETS = {
                                              torch_compile=False)),
     "quick": ("Default: both model sizes at batch 4.", Config()),
 }
+
+
+def tracker_config(size: str) -> dt.TrackerConfig:
+    """GRU3_VO of `size` on the moving-sensor simulator's grid (Dataset 2)."""
+    grid = ms.MovingSensorConfig(dataset=2).grid
+    features, kernel = SIZES[size]
+    return with_features(dt.build("GRU3_VO", grid_shape=grid.shape, cell_size=grid.cell_size),
+                         features, kernel)
 
 
 _VARIANTS = {  # name: (JAX's own convolution gradients inside the cells, unroll)
@@ -228,40 +246,6 @@ def synthetic_batch(tcfg: dt.TrackerConfig, batch: int, seq_len: int, seed: int 
     ego = (rng.normal(size=(batch, seq_len, 3)) * [0.5, 0.5, 0.1]).astype(np.float32)
     return {"visibility": vis, "occupancy": occ, "ego": ego,
             "shown": np.asarray(tracking.schedule(seq_len, seq_len // 2, seq_len - seq_len // 2))}
-
-
-def network_convolutions(tcfg: dt.TrackerConfig, batch: int) -> dict:
-    """The convolutions of one filter step: name -> (input shape, kernel shape, dilation)."""
-    hw, out, c_in = tcfg.grid_shape, {}, tcfg.input_channels
-    if tcfg.encoder_features:
-        k = tcfg.encoder_kernel
-        out["encoder"] = ((batch, *hw, c_in), (k, k, c_in, tcfg.encoder_features), 1)
-        c_in = tcfg.encoder_features
-    for l, s in enumerate(tcfg.layers):
-        shape = (batch, *hw, c_in + s.features)
-        for part, c_out in (("gates", 2 * s.features), ("cand", s.features)):
-            if s.kind == "rnn" and part == "cand":
-                continue
-            c = s.features if s.kind == "rnn" else c_out
-            out[f"L{l} {part} {c_in + s.features}->{c} {s.kernel}x{s.kernel} d{s.dilation}"] = (
-                shape, (s.kernel, s.kernel, c_in + s.features, c), s.dilation)
-        c_in = s.features
-    k = tcfg.decoder_kernel
-    out[f"decoder {tcfg.decoder_features}->1 {k}x{k}"] = (
-        (batch, *hw, tcfg.decoder_features), (k, k, tcfg.decoder_features, 1), 1)
-    return out
-
-
-def conv_flops(x_shape, w_shape) -> float:
-    """Multiply-adds x 2 of a 'same' convolution."""
-    return 2.0 * np.prod(x_shape[:-1]) * np.prod(w_shape)
-
-
-def training_flops(tcfg: dt.TrackerConfig, batch: int, seq_len: int) -> float:
-    """Convolution FLOPs of one training step: 3 x the forward's (the backward pass has an
-    input- and a weight-gradient convolution per convolution)."""
-    per_step = sum(conv_flops(x, w) for x, w, _ in network_convolutions(tcfg, batch).values())
-    return 3.0 * seq_len * per_step
 
 
 def _reply(msg: dict) -> None:
@@ -492,8 +476,7 @@ def main(cfg: Config) -> dict:
     t0 = time.perf_counter()
     tables = {}
     for size in cfg.sizes:
-        ms_cfg = MS_PRESETS[size][1]
-        tcfg = tracker_config(ms_cfg, "GRU3_VO", 2)
+        tcfg = tracker_config(size)
         params = dt.init_params(jax.random.key(0), tcfg)
         batch = _batch(jax.random.key(1), cfg.batch_size, cfg.seq_len, tcfg.grid_shape)
         steps = _train_step_times(cfg, size, tcfg, params, batch)
@@ -502,7 +485,7 @@ def main(cfg: Config) -> dict:
         row.update({f"ratio_to_unrolled_lax/{k}": v / ref for k, v in steps.items()})
         row["train_s_per_sequence"] = steps["scan_custom_conv"] / cfg.batch_size
         row.update(_forward_times(cfg, tcfg, params))
-        row.update({"features": ms_cfg.features, "kernel": ms_cfg.kernel,
+        row.update({"features": SIZES[size][0], "kernel": SIZES[size][1],
                     "batch_size": cfg.batch_size, "seq_len": cfg.seq_len})
         tables[f"GRU3_VO_{size}"] = row
         print(size, {k: round(v, 4) for k, v in row.items()}, flush=True)

@@ -156,7 +156,7 @@ def session(cfg: TrackerConfig, params: dict, batch: dict, compile: bool):
     `(info, handlers, peak)`: parameter count, loss and torch.compile times; one timed call per
     `train/eager`, `forward/eager` (and `.../compiled`); the rates of the network's
     convolutions alone in GFLOP/s."""
-    from experiments.benchmark_tracking import conv_flops, network_convolutions
+    from dtrack.cell import conv_flops, network_convolutions
 
     torch.set_num_threads(1)
     tb = to_torch_batch(batch)

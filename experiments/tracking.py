@@ -248,7 +248,7 @@ def observations(data: dict, shown: np.ndarray) -> np.ndarray:
     """Tracker inputs `(N, T, H, W, 2)` float32 of a dataset, all zeros where the input is
     blanked (`shown (T,)` False), as the baselines take them."""
     obs = np.stack([data["visibility"], data["occupancy"]], -1).astype(np.float32)
-    return dt.blank_inputs(obs, np.asarray(shown))
+    return np.asarray(dt.blank_inputs(obs, np.asarray(shown)))
 
 
 def memory_baselines(data: dict, shown: np.ndarray, cell_size: float,

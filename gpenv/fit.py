@@ -102,8 +102,18 @@ def adam_screen(u0, d2, y, *, kernel: str, noise_floor: float, steps: int, learn
     return u
 
 
+_TRACES = {"screen": 0, "full": 0}
+
+
+def trace_counts() -> dict[str, int]:
+    """How often the restart screen and the full-data L-BFGS of `fit` have been traced, i.e.
+    compiled, in this process: new targets of the same shapes and settings reuse the programs."""
+    return dict(_TRACES)
+
+
 def _screen(U0, x_sub, y_sub, d2_full, y_full, blocks, kernel, noise_floor, steps, learning_rate):
     """Vmapped Adam of every restart on the subset, then the full-data NLL of each result."""
+    _TRACES["screen"] += 1  # runs at trace time only
     d2_sub = self_sq_dists(x_sub, blocks)
     kw = dict(kernel=kernel, noise_floor=noise_floor)
     U = jax.vmap(lambda u: adam_screen(u, d2_sub, y_sub, steps=steps, learning_rate=learning_rate, **kw))(U0)
@@ -114,7 +124,14 @@ def _screen(U0, x_sub, y_sub, d2_full, y_full, blocks, kernel, noise_floor, step
 
 _OPT_STATIC = ("kernel", "noise_floor", "max_iter", "gtol", "ftol")
 _screen = jax.jit(_screen, static_argnames=("blocks", "kernel", "noise_floor", "steps"))
-_full = jax.jit(lbfgs_minimise, static_argnames=_OPT_STATIC)
+
+
+def _full(*args, **kwargs):
+    _TRACES["full"] += 1  # runs at trace time only
+    return lbfgs_minimise(*args, **kwargs)
+
+
+_full = jax.jit(_full, static_argnames=_OPT_STATIC)
 _sq_dists = jax.jit(self_sq_dists, static_argnames=("blocks",))
 
 

@@ -37,8 +37,8 @@ at the junction centre, X north, Y east, heading clockwise from north, docs/conv
   bus 10-12 x 2.45-2.55 m, 5-8 m/s. Vehicles slow for turns (lateral acceleration <= 2 m/s^2).
   The overlaps are the thesis's own observations (4.3.5): cyclists "cycle more slowly, thus
   exhibiting the behaviour of a pedestrian" and "some pedestrians were observed to run across
-  the scene"; with one size per class (`IntersectionParams.ideal()`, the first version of this
-  junction) a class could be read off a single scan's footprint.
+  the scene"; with one size per class (`IntersectionParams.ideal()`) a class could be read off a single
+  scan's footprint.
 - Stopping and starting: a fixed-time signal gives the N/S arms `green` 18 s, then `intergreen`
   4 s of all-red, then the E/W arms 18 s and 4 s all-red (random cycle offset per sequence).
   Vehicles and cyclists stop at a line 1 m before the zebra while their arm has red or while the
@@ -87,8 +87,8 @@ at the junction centre, X north, Y east, heading clockwise from north, docs/conv
   object instead of 97%, and 4.8% of visible free cells inside one instead of 2.2%. They matter
   for the comparison of chapter 4: a pipeline that copies or clusters the last scan carries each
   spurious or missing return forward, while a learned filter predicts the expected observation.
-  `IntersectionParams.ideal()` switches them off, with the one-size agents, and reproduces the
-  first version of this junction bit for bit.
+  `IntersectionParams.ideal()` switches them off, with the one-size agents: an idealised
+  junction with perfect sensing and one size per class.
 
 Speed (jax 0.10.2, the 2 CPU cores otherwise idle): `sample_batch` of 8 sequences x 40 frames at
 100 x 100 (240 burn-in steps each), laser artefacts included, takes 1.96-2.33 s after a compile

@@ -127,7 +127,7 @@ def test_after_a_fallback_the_rewritten_step_is_good(saved, straight, tmp_path):
 
 @pytest.mark.slow
 def test_flipped_array_bytes_fail_the_checksum(saved, straight, tmp_path):
-    """Flips that tensorstore reads without complaint (the issue's 3.9e19 weights) are caught
+    """Flips that tensorstore reads without complaint (weights such as 3.9e19) are caught
     by the per-leaf sha256 of the record, wherever they land."""
     caught = 0
     for k, at in enumerate(np.linspace(0.05, 0.95, 7)):

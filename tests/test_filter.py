@@ -115,13 +115,26 @@ def test_sequence_loss_is_finite_and_differentiable():
     assert all(np.isfinite(norms)) and sum(n > 0 for n in norms) == len(norms)
 
 
+def test_blank_inputs_keeps_shown_steps_and_the_kept_cells():
+    obs = _obs(jax.random.key(9), (2,), t=4)  # (2, 4, H, W, 2)
+    shown = jnp.array([True, False, True, False])
+    keep = jnp.zeros((4, *obs.shape[2:4]), bool).at[:, 0].set(True)  # first row always kept
+    out = np.asarray(dt.blank_inputs(obs, shown, keep))
+    np.testing.assert_array_equal(out[:, [0, 2]], np.asarray(obs)[:, [0, 2]])
+    np.testing.assert_array_equal(out[:, [1, 3], 0], np.asarray(obs)[:, [1, 3], 0])
+    assert not out[:, [1, 3], 1:].any()
+    np.testing.assert_array_equal(np.asarray(dt.blank_inputs(obs, shown)[:, [1, 3]]), 0.0)
+    batch = {"visibility": obs[..., 0], "occupancy": obs[..., 1], "shown": shown, "keep": keep}
+    np.testing.assert_array_equal(np.asarray(dt.batch_inputs(batch)), out)
+
+
 def test_step_compiles_once_for_new_values():
     cfg, params = _setup("GRU3_VO")
     state = dt.init_state(cfg)
-    before = dt._step_jit._cache_size()
+    before = dt.trace_counts()["step"]
     for t in range(4):
         state, _ = dt.step(cfg, params, state, _obs(jax.random.key(t), ()), jnp.array([0.1 * t, 0., 0.]))
-    assert dt._step_jit._cache_size() - before <= 1
+    assert dt.trace_counts()["step"] - before <= 1
 
 
 def test_bad_inputs_raise_clear_errors():

@@ -11,7 +11,8 @@ import threadpoolctl
 import gpenv
 from experiments import benchmark_gp
 from gpenv import gp
-from gpenv.fit import _full, _screen, adam_screen, host_sq_dists, initial_guess, restart_starts
+from gpenv.fit import (_screen, adam_screen, host_sq_dists, initial_guess, restart_starts,
+                       trace_counts)
 from gpenv.kernels import self_sq_dists
 
 N, WORDS = 150, 20  # one size everywhere, so the fits share their compilations
@@ -78,9 +79,9 @@ def test_vmapped_restarts_equal_sequential():
 def test_fitted_values_map_back_to_natural_units_and_compile_once():
     x, y = make_data(N, 3)
     a = gpenv.fit(x, y, BLOCKS)
-    cache = (_screen._cache_size(), _full._cache_size())
+    traces = trace_counts()
     b = gpenv.fit(x, 10 * y + 5, BLOCKS)  # same normalised targets
-    assert (_screen._cache_size(), _full._cache_size()) == cache  # no retrace, no recompile
+    assert trace_counts() == traces  # no retrace, so no recompile
     np.testing.assert_allclose(b.params.lengthscales, a.params.lengthscales, rtol=1e-6)
     np.testing.assert_allclose(b.params.signal_std, 10 * a.params.signal_std, rtol=1e-6)
     np.testing.assert_allclose(b.params.noise_std, 10 * a.params.noise_std, rtol=1e-6)

@@ -82,11 +82,11 @@ def test_the_step_compiles_once(model):
     for k in range(2):
         tracker.add_odometry(P * k, _pose(P * k))
         tracker.add_scan(P * k, _ranges(k))
-    size = dt._step_jit._cache_size()
+    size = dt.trace_counts()["step"]
     for k in range(2, 5):
         tracker.add_odometry(P * k, _pose(P * k))
         tracker.add_scan(P * k, _ranges(k))
-    assert dt._step_jit._cache_size() == size
+    assert dt.trace_counts()["step"] == size
 
 
 def test_scans_at_three_times_the_rate_use_the_latest_of_each_tick(model):

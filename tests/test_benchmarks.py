@@ -1,0 +1,40 @@
+"""The benchmarks' cost model and configuration (no timing: timings are the benchmark's job)."""
+import pytest
+
+from dtrack import filter as dt
+from dtrack.cell import conv_flops, network_convolutions, training_flops
+from dtrack.configs import with_features
+from experiments import benchmark_tracking as bt
+from experiments import moving_sensor
+
+
+def test_benchmark_sizes_are_the_moving_sensor_presets_networks():
+    for size, (features, kernel) in bt.SIZES.items():
+        preset = moving_sensor.PRESETS[size][1]
+        assert (preset.features, preset.kernel) == (features, kernel), size
+        tcfg = bt.tracker_config(size)
+        assert tcfg == moving_sensor.tracker_config(preset, "GRU3_VO", 2)
+
+
+def test_network_convolutions_and_flops_of_a_small_gru():
+    """GRU3_VO with 4 maps, 3x3, on 10 x 12: per layer a gates (2C) and a candidate (C)
+    convolution of [x, h], then the 7x7 decoder of the stacked state; FLOPs = 2 x MACs and a
+    training step is three forward passes' worth per frame."""
+    cfg = with_features(dt.build("GRU3_VO", grid_shape=(10, 12)), 4, 3)
+    convs = network_convolutions(cfg, batch=2)
+    shapes = [(x, w) for x, w, _ in convs.values()]
+    c_in = [2, 4, 4]
+    expect = []
+    for c in c_in:
+        expect += [((2, 10, 12, c + 4), (3, 3, c + 4, 8)), ((2, 10, 12, c + 4), (3, 3, c + 4, 4))]
+    k = cfg.decoder_kernel
+    expect.append(((2, 10, 12, cfg.decoder_features), (k, k, cfg.decoder_features, 1)))
+    assert shapes == expect
+    assert conv_flops((2, 10, 12, 6), (3, 3, 6, 8)) == 2 * 2 * 10 * 12 * 9 * 6 * 8
+    per_step = sum(conv_flops(x, w) for x, w in expect)
+    assert training_flops(cfg, 2, 5) == pytest.approx(3 * 5 * per_step)
+
+
+def test_benchmark_rejects_unknown_sizes():
+    with pytest.raises(ValueError, match="--sizes must name sizes"):
+        bt.Config(sizes=("huge",))
