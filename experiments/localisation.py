@@ -6,8 +6,8 @@ test A), plus a model without appearance (x = [d, c]); Figs 3.6 and 3.9-3.11 (lo
 quality along the routes); and the envelope as a 2D cost map (mean and std) around both routes.
 
 One deviation from the thesis: by default the GP is fitted to sqrt(y), not to the count y, and its
-prediction is squared back (`target_transform`, `to_counts`; `--target count` fits y as the
-thesis does). Table 3.1's F1 is unchanged in meaning: a place counts as localised when the
+prediction is squared back (`gpenv.envelope.target_transform`, `to_counts`; `--target count`
+fits y as the thesis does). Table 3.1's F1 is unchanged in meaning: a place counts as localised when the
 predicted count is at least 25.
 
     python -m experiments.localisation            # quick: ~4 min on one core when nothing is cached
@@ -31,7 +31,8 @@ from typing import Literal
 import numpy as np
 
 import gpenv
-from gpenv import costmap, features
+from gpenv import costmap, envelope, features
+from gpenv.envelope import RouteData, f1_score, route_data, to_counts
 from sims.teach_repeat import plots
 from sims.teach_repeat.collect import CollectConfig, collect_route, run_scene, vocabulary_descriptors
 from sims.teach_repeat.localiser import LocaliserConfig, localise, make_keyframe
@@ -41,7 +42,6 @@ from sims.teach_repeat.routes import ROUTES
 
 THESIS_F1 = {"scenario_I": {"bow": 0.949, "dap": 0.939}, "scenario_II": {"bow": 0.915},
              "scenario_III": {"bow": 0.799}}
-BLOCK_NAMES = {"bow": ("bow", "d", "c"), "dap": ("s", "d", "c"), "no_appearance": ("d", "c")}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,111 +114,11 @@ PRESETS = {
 }
 
 
-@dataclasses.dataclass(frozen=True)
-class RouteData:
-    """GP-ready samples of one route (n repeat frames, N keyframes, K words)."""
-
-    name: str
-    path: features.PathSpline  # spline through the keyframe positions
-    keyframe_s: np.ndarray  # (N,) arc length of keyframes on `path`
-    keyframe_bow: np.ndarray  # (N, K)
-    n_landmarks: np.ndarray  # (N,) landmarks per keyframe
-    xy: np.ndarray  # (n, 2) repeat positions
-    offset: np.ndarray  # (n,) commanded offset of the frame's run
-    s: np.ndarray  # (n,) arc length of the projection on `path`
-    d: np.ndarray  # (n,) signed cross-track error, metres right +
-    c: np.ndarray  # (n,) curvature at s, 1/m
-    keyframe: np.ndarray  # (n,) nearest keyframe along the path
-    y: np.ndarray  # (n,) RANSAC inliers against the keyframe
-
-    def subset(self, mask: np.ndarray) -> "RouteData":
-        per_frame = ("xy", "offset", "s", "d", "c", "keyframe", "y")
-        return dataclasses.replace(self, **{k: getattr(self, k)[mask] for k in per_frame})
-
-    def inputs(self, model: str) -> tuple[np.ndarray, tuple[int, ...]]:
-        return features.envelope_inputs(model, d=self.d, c=self.c, bow=self.keyframe_bow[self.keyframe], s=self.s)
-
-
-def route_data(name: str, taught, repeats, vocab: features.Vocabulary, use_idf: bool) -> RouteData:
-    """Builds x = [b, d, c] and y for every repeat frame of a route."""
-    path = features.PathSpline.fit(taught.poses[:, :2])
-    kf_s, _ = path.project(taught.poses[:, :2])
-    bow = np.stack([features.bow_vector(vocab, taught.descriptors_of(k), use_idf=use_idf)
-                    for k in range(len(taught))])
-    xy = np.concatenate([r.poses[:, :2] for r in repeats])
-    s, d = path.project(xy)
-    keyframe = np.argmin(np.abs(s[:, None] - kf_s[None]), 1)
-    return RouteData(name, path, kf_s, bow, taught.n_landmarks, xy,
-                     np.concatenate([np.full(len(r.s), r.offset) for r in repeats]), s, d,
-                     path.curvature(s), keyframe, np.concatenate([r.n_inliers for r in repeats]).astype(float))
-
-
-def f1_score(y_true: np.ndarray, y_pred: np.ndarray, threshold: float) -> dict[str, float]:
-    """Precision, recall and F1 of the class "localised" (y >= threshold) for predicted values."""
-    t, p = np.asarray(y_true) >= threshold, np.asarray(y_pred) >= threshold
-    if t.shape != p.shape:
-        raise ValueError(f"y_true and y_pred must have one shape, got {t.shape} and {p.shape}")
-    tp, fp, fn = np.sum(t & p), np.sum(~t & p), np.sum(t & ~p)
-    return {"precision": float(tp / max(tp + fp, 1)), "recall": float(tp / max(tp + fn, 1)),
-            "f1": float(2 * tp / max(2 * tp + fp + fn, 1))}
-
-
-def guess_params(x: np.ndarray, y: np.ndarray, sizes: tuple[int, ...]) -> gpenv.GPParams:
-    """Median pairwise distance per block, signal std the rms of y, noise a third of it (no fit)."""
-    sub = x[:: max(1, len(x) // 200)]
-    ls, start = [], 0
-    for size in sizes:
-        blk = sub[:, start:start + size]
-        dist = np.sqrt(np.sum((blk[:, None] - blk[None]) ** 2, -1))
-        ls.append(float(np.median(dist[dist > 0])) if np.any(dist > 0) else 1.0)
-        start += size
-    scale = float(np.sqrt(np.mean(y**2))) or 1.0
-    return gpenv.GPParams(np.array(ls), np.float64(scale), np.float64(scale / 3))
-
-
-def target_transform(y: np.ndarray, target: str) -> np.ndarray:
-    """What the GP is fitted to: `sqrt(y)` for target "sqrt", `y` itself for "count".
-
-    Why sqrt: the inlier count is a count whose spread across repeats grows with its level. On the
-    quick data, at one keyframe the 7 repeats of Route A differ by a median std of 5 matches where
-    the mean is below 15 and by 22 where it is above 100, while the std of sqrt(y) stays within
-    0.6-1.3 at every level (the variance-stabilising transform of Poisson-like counts). A GP has
-    one noise variance, so fitted to y it spends it on the facades' large counts and treats the
-    differences near the 25-match threshold as noise; on sqrt(y) the scale is even. The thesis fits
-    y directly; `target="count"` does that.
-    """
-    if target == "sqrt":
-        return np.sqrt(np.maximum(y, 0.0))
-    if target == "count":
-        return np.asarray(y, np.float64)
-    raise ValueError(f"target must be 'sqrt' or 'count', got {target!r}")
-
-
-def to_counts(mean: np.ndarray, std: np.ndarray, target: str) -> tuple[np.ndarray, np.ndarray]:
-    """Predictive mean `(Q,)` and std `(Q,)` of the GP in matches.
-
-    For "sqrt" the GP predicts z = sqrt(y) ~ N(mean, std^2); the point prediction is the median
-    max(mean, 0)^2 (so y >= 25 exactly when the predicted z >= 5), and the std is that of z^2,
-    sqrt(4 mean^2 std^2 + 2 std^4).
-    """
-    if target == "count":
-        return mean, std
-    return np.maximum(mean, 0.0) ** 2, np.sqrt(4 * mean**2 * std**2 + 2 * std**4)
-
-
 def fit_model(model: str, train: RouteData, cfg: Config) -> gpenv.FittedGP:
-    """The zero-mean (thesis) or constant-mean Matern GP of one model, fitted on `train`'s
-    transformed targets (`target_transform`)."""
-    x, sizes = train.inputs(model)
-    y = target_transform(train.y, cfg.target)
-    if len(y) > cfg.max_train:
-        keep = np.sort(np.random.default_rng(cfg.seed).choice(len(y), cfg.max_train, replace=False))
-        x, y = x[keep], y[keep]
-    blocks = gpenv.Blocks(sizes, BLOCK_NAMES[model])
-    normalise = "std" if cfg.prior_mean == "zero" else "mean_std"
-    if not cfg.optimise:
-        return gpenv.condition(guess_params(x, y, sizes), x, y, blocks, kernel=cfg.kernel, normalise=normalise)
-    return gpenv.fit(x, y, blocks, kernel=cfg.kernel, restarts=cfg.restarts, seed=cfg.seed, normalise=normalise)
+    """`gpenv.envelope.fit_envelope` with this study's GP settings."""
+    return envelope.fit_envelope(model, train, target=cfg.target, kernel=cfg.kernel,
+                                 prior_mean=cfg.prior_mean, optimise=cfg.optimise,
+                                 restarts=cfg.restarts, seed=cfg.seed, max_train=cfg.max_train)
 
 
 def scenario(train: RouteData, test: RouteData, models: tuple[str, ...], cfg: Config) -> dict:

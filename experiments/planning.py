@@ -38,6 +38,7 @@ from dtrack.configs import with_features
 import gpenv
 from experiments import localisation, results, tracking
 from gpenv import costmap, features
+from gpenv import envelope as route_envelope
 from planner import astar, closedloop, envelope, predictors
 from sims import crossing as cr
 from sims.teach_repeat import runs
@@ -314,8 +315,10 @@ def envelope_study(cfg: Config) -> tuple[dict, dict]:
     vocab = features.build_vocabulary(desc, lcfg.n_words, iterations=lcfg.vocab_iterations,
                                       seed=lcfg.seed)
     taught, repeats = collect_route("A", col, cache_dir=cache, world=world)
-    data = localisation.route_data("A", taught, repeats, vocab, lcfg.use_idf)
-    fitted = localisation.fit_model("bow", data, dataclasses.replace(lcfg, target="sqrt"))
+    data = route_envelope.route_data("A", taught, repeats, vocab, lcfg.use_idf)
+    fitted = route_envelope.fit_envelope(
+        "bow", data, target="sqrt", kernel=lcfg.kernel, prior_mean=lcfg.prior_mean,
+        optimise=lcfg.optimise, restarts=lcfg.restarts, seed=lcfg.seed, max_train=lcfg.max_train)
 
     def target_space(x):  # the predictive distribution of sqrt(matches), noise included
         p = gpenv.predict(fitted, x)

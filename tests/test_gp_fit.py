@@ -94,3 +94,30 @@ def test_fitted_values_map_back_to_natural_units_and_compile_once():
     assert a.params.lengthscales.dtype == np.float64 and a.info.wall_time_s > 0
     # Fitted noise is of the order of the simulated 5 matches (clipping at 0 removes some).
     assert 2.0 < a.params.noise_std < 8.0
+
+
+def test_envelope_fit_subsets_validates_and_matches_a_direct_fit():
+    """fit_envelope = gpenv.fit on the transformed targets of the model's input blocks; a seeded
+    subset beyond max_train; bad model or prior names are refused."""
+    from gpenv import envelope, features
+
+    rng = np.random.default_rng(0)
+    n = 40
+    path = features.PathSpline.fit(np.column_stack([np.linspace(0, 20, 5), np.zeros(5)]))
+    bow = rng.dirichlet(np.ones(3), size=5)
+    s = np.linspace(0, 20, n)
+    data = envelope.RouteData("T", path, np.linspace(0, 20, 5), bow, np.full(5, 50), np.zeros((n, 2)),
+                              np.zeros(n), s, rng.normal(0, 1, n), np.zeros(n),
+                              np.minimum((s // 5).astype(int), 4), rng.poisson(30, n).astype(float))
+    got = envelope.fit_envelope("bow", data, optimise=False, max_train=25, seed=3)
+    keep = np.sort(np.random.default_rng(3).choice(n, 25, replace=False))
+    x, sizes = data.inputs("bow")
+    y = np.sqrt(data.y)
+    want = gpenv.condition(envelope.guess_params(x[keep], y[keep], sizes), x[keep], y[keep],
+                           gpenv.Blocks(sizes, ("bow", "d", "c")), normalise="std")
+    np.testing.assert_allclose(got.params.lengthscales, want.params.lengthscales)
+    np.testing.assert_allclose(gpenv.predict(got, x).mean, gpenv.predict(want, x).mean)
+    with pytest.raises(ValueError, match="model must be one of"):
+        envelope.fit_envelope("sift", data)
+    with pytest.raises(ValueError, match="prior_mean"):
+        envelope.fit_envelope("bow", data, prior_mean="linear")

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from experiments import localisation
-from gpenv import costmap, features
+from gpenv import costmap, envelope, features
 
 
 def _circle(radius, n=200, clockwise=False):
@@ -112,22 +112,22 @@ def test_smoke_run_writes_metrics(tmp_path):
 
 def test_sqrt_target_round_trips_and_keeps_the_threshold():
     y = np.array([0.0, 4.0, 24.0, 25.0, 26.0, 300.0])
-    z = localisation.target_transform(y, "sqrt")
+    z = envelope.target_transform(y, "sqrt")
     np.testing.assert_allclose(z, [0, 2, np.sqrt(24), 5, np.sqrt(26), np.sqrt(300)])
-    mean, std = localisation.to_counts(z, np.zeros_like(z), "sqrt")
+    mean, std = envelope.to_counts(z, np.zeros_like(z), "sqrt")
     np.testing.assert_allclose(mean, y)
     assert np.all(std == 0)
     assert list(mean >= 25) == list(z >= 5)
     # a negative predicted sqrt is no localisation; the std is that of the square of N(m, s^2)
     m, s = np.array([-1.0, 3.0]), np.array([0.5, 0.8])
-    mean, std = localisation.to_counts(m, s, "sqrt")
+    mean, std = envelope.to_counts(m, s, "sqrt")
     assert mean[0] == 0 and mean[1] == 9.0
     draws = np.random.default_rng(0).normal(m[1], s[1], 400_000) ** 2
     np.testing.assert_allclose(std[1], draws.std(), rtol=0.01)
-    np.testing.assert_array_equal(localisation.target_transform(y, "count"), y)
-    assert localisation.to_counts(m, s, "count") == (m, s)
+    np.testing.assert_array_equal(envelope.target_transform(y, "count"), y)
+    assert envelope.to_counts(m, s, "count") == (m, s)
     with pytest.raises(ValueError, match="target"):
-        localisation.target_transform(y, "log")
+        envelope.target_transform(y, "log")
 
 
 def test_repeat_spread_bands_keyframes_by_their_mean_count():
@@ -141,6 +141,6 @@ def test_repeat_spread_bands_keyframes_by_their_mean_count():
 def _tiny_route():
     path = features.PathSpline.fit(np.stack([np.arange(6.0), np.zeros(6)], 1))
     n = 4
-    return localisation.RouteData("T", path, np.array([0.0, 2.0]), np.full((2, 3), 1 / 3), np.array([10, 10]),
+    return envelope.RouteData("T", path, np.array([0.0, 2.0]), np.full((2, 3), 1 / 3), np.array([10, 10]),
                                   np.zeros((n, 2)), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n),
                                   np.zeros(n, int), np.zeros(n))
