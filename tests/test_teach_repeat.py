@@ -129,6 +129,19 @@ def test_world_fingerprint_follows_layout_and_cache_key_follows_world():
     assert cfg.key("A", same) != cfg.key("B", same)
 
 
+def test_cache_key_follows_the_code_and_opencv(monkeypatch):
+    """Another renderer/localiser source or OpenCV version never reads a cached route."""
+    from sims.teach_repeat import collect
+
+    world = open_lawn(np.random.default_rng(5), panorama_width=256)
+    cfg = collect.CollectConfig()
+    fp = collect.code_fingerprint()
+    assert fp == collect.code_fingerprint() and len(fp) == 12
+    before = cfg.key("A", world)
+    monkeypatch.setattr(collect, "code_fingerprint", lambda: "edited")
+    assert cfg.key("A", world) != before
+
+
 def test_park_areas_draw_from_their_own_random_streams(monkeypatch):
     """Editing one area's layout leaves the other areas' quads and textures as they were."""
     from sims.teach_repeat import park

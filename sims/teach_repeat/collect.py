@@ -2,9 +2,9 @@
 
 `collect_route` renders a route's teach pass and its repeats at the thesis offsets, each run under
 its own seeded appearance, and caches the result as `.npz` under `cache_dir` (keyed by a hash of
-everything that determines it: the configuration, `CACHE_VERSION` for the renderer and localiser
-code, and the world's fingerprint for its layout and textures), because rendering is the slow part
-of the experiment.
+everything that determines it: the configuration, the package's source and the OpenCV and NumPy
+versions (`code_fingerprint`), and the world's fingerprint for its layout and textures), because
+rendering is the slow part of the experiment.
 `vocabulary_descriptors` drives the third route once and returns all its ORB descriptors.
 """
 
@@ -25,6 +25,19 @@ from sims.teach_repeat.routes import OFFSETS, ROUTES, Controller, sample_route
 from sims.teach_repeat.world import World
 
 CACHE_VERSION = 9  # bump when the simulator changes what a configuration renders
+
+
+def code_fingerprint() -> str:
+    """Hash of this package's source and of the OpenCV and NumPy versions: a cached route is
+    reused only by the code that made it, so an edited renderer or localiser, or another
+    OpenCV, can never read stale data."""
+    import cv2
+
+    h = hashlib.sha1(f"{cv2.__version__}/{np.__version__}".encode())
+    for path in sorted(Path(__file__).parent.glob("*.py")):
+        h.update(path.name.encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()[:12]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,8 +69,8 @@ class CollectConfig:
         """Cache key of one route's data: everything but the other routes' variability, and the
         fingerprint of `world` (built from `world_seed` when None)."""
         shared = dataclasses.replace(self, variability=())
-        text = (f"v{CACHE_VERSION}/{route}/{self.variability_of(route)}/{shared!r}/"
-                f"{_world(self, world).fingerprint()}")
+        text = (f"v{CACHE_VERSION}/{code_fingerprint()}/{route}/{self.variability_of(route)}/"
+                f"{shared!r}/{_world(self, world).fingerprint()}")
         return hashlib.sha1(text.encode()).hexdigest()[:16]
 
 
