@@ -316,9 +316,7 @@ def envelope_study(cfg: Config) -> tuple[dict, dict]:
                                       seed=lcfg.seed)
     taught, repeats = collect_route("A", col, cache_dir=cache, world=world)
     data = route_envelope.route_data("A", taught, repeats, vocab, lcfg.use_idf)
-    fitted = route_envelope.fit_envelope(
-        "bow", data, target="sqrt", kernel=lcfg.kernel, prior_mean=lcfg.prior_mean,
-        optimise=lcfg.optimise, restarts=lcfg.restarts, seed=lcfg.seed, max_train=lcfg.max_train)
+    fitted = localisation.fit_model("bow", data, dataclasses.replace(lcfg, target="sqrt"))
 
     def target_space(x):  # the predictive distribution of sqrt(matches), noise included
         p = gpenv.predict(fitted, x)

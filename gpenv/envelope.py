@@ -23,7 +23,6 @@ from gpenv.kernels import Blocks, GPParams
 
 BLOCK_NAMES = {"bow": ("bow", "d", "c"), "dap": ("s", "d", "c"), "no_appearance": ("d", "c")}
 """The length-scale blocks of each model's inputs (`features.envelope_inputs`)."""
-TARGETS = ("sqrt", "count")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -151,5 +150,5 @@ def fit_envelope(model: str, train: RouteData, *, target: str = "sqrt",
     return fit(x, y, blocks, kernel=kernel, restarts=restarts, seed=seed, normalise=normalise)
 
 
-__all__ = ["BLOCK_NAMES", "TARGETS", "RouteData", "route_data", "f1_score", "guess_params",
+__all__ = ["BLOCK_NAMES", "RouteData", "route_data", "f1_score", "guess_params",
            "target_transform", "to_counts", "fit_envelope"]

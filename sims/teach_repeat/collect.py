@@ -11,6 +11,7 @@ rendering is the slow part of the experiment.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 from pathlib import Path
 
@@ -24,9 +25,7 @@ from sims.teach_repeat.renderer import Camera
 from sims.teach_repeat.routes import OFFSETS, ROUTES, Controller, sample_route
 from sims.teach_repeat.world import World
 
-CACHE_VERSION = 9  # bump when the simulator changes what a configuration renders
-
-
+@functools.cache
 def code_fingerprint() -> str:
     """Hash of this package's source and of the OpenCV and NumPy versions: a cached route is
     reused only by the code that made it, so an edited renderer or localiser, or another
@@ -69,7 +68,7 @@ class CollectConfig:
         """Cache key of one route's data: everything but the other routes' variability, and the
         fingerprint of `world` (built from `world_seed` when None)."""
         shared = dataclasses.replace(self, variability=())
-        text = (f"v{CACHE_VERSION}/{code_fingerprint()}/{route}/{self.variability_of(route)}/"
+        text = (f"{code_fingerprint()}/{route}/{self.variability_of(route)}/"
                 f"{shared!r}/{_world(self, world).fingerprint()}")
         return hashlib.sha1(text.encode()).hexdigest()[:16]
 
