@@ -124,4 +124,4 @@ def main(cfg: Config) -> dict:
 
 
 if __name__ == "__main__":
-    main(results.preset_cli(PRESETS, "quick", __doc__))
+    main(results.preset_cli(PRESETS, "quick", __doc__, compile_cache=False))

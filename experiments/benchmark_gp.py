@@ -17,13 +17,21 @@ written like sklearn's own `Matern(nu=1.5)` (distances by `pdist`, the gradient 
 L-BFGS-B run, started from the same data-driven initial guess as gpenv. Both optimise the same
 objective, so their final NLLs are comparable. BLAS threads are set once for the whole run
 (``--blas-threads``), identically for both sides. Writes
-results/benchmark_gp/<preset>/metrics.json, table `fit_speed` with rows `N<size>`.
+results/benchmark_gp/<preset>/metrics.json, table `fit_speed` with rows `N<size>`, and table
+`cold_start` (rows `n<size>`): the fit in two fresh processes sharing JAX's persistent compilation
+cache, the way the CLIs run it (`experiments.results.enable_compilation_cache`): empty for the first
+(`cold_s`), filled for the second (`second_process_s`), and the second process's next fit (`warm_s`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
 import pathlib
+import subprocess
+import sys
+import tempfile
 import time
 from contextlib import nullcontext
 
@@ -55,6 +63,10 @@ class Config:
     """Training-set sizes N fitted by both gpenv and scikit-learn."""
     large_sizes: tuple[int, ...] = (5000,)
     """Sizes fitted by gpenv only, once (cold: compilation included, so gpenv_s = gpenv_cold_s)."""
+    cold_sizes: tuple[int, ...] = (1000,)
+    """Sizes of table `cold_start`: the fit in fresh processes sharing one persistent compilation
+    cache, empty for the first process (cold_s) and filled by it for the second
+    (second_process_s); warm_s is the second process's second fit. Each must be in `sizes`."""
     bow_dim: int = 98
     """Words of the bag-of-words block."""
     restarts: int = 8
@@ -67,8 +79,15 @@ class Config:
     """Root folder of the results."""
 
 
+    def __post_init__(self):
+        if not set(self.cold_sizes) <= set(self.sizes):
+            raise ValueError(f"--cold-sizes must be a subset of --sizes {list(self.sizes)} "
+                             f"(their sklearn time is the reference), got {list(self.cold_sizes)}")
+
+
 PRESETS = {
-    "smoke": ("Seconds: N = 150.", Config(preset="smoke", sizes=(150,), large_sizes=(), bow_dim=20, restarts=2)),
+    "smoke": ("Seconds: N = 150.", Config(preset="smoke", sizes=(150,), large_sizes=(),
+                                          cold_sizes=(150,), bow_dim=20, restarts=2)),
     "quick": ("Default: N = 1000, 2000 against sklearn, 5000 gpenv only.", Config()),
 }
 
@@ -220,6 +239,46 @@ def benchmark_size(n: int, cfg: Config, with_sklearn: bool) -> dict:
     return row
 
 
+def fresh_process_fit(n: int, cfg: Config, cache_dir: pathlib.Path) -> dict:
+    """Fit N = n twice in a new Python process whose persistent compilation cache is `cache_dir`;
+    the first fit's time (`first_s`) includes whatever compilation the cache does not hold."""
+    env = {**os.environ, "PYTHONHASHSEED": "0"}
+    if cfg.blas_threads:
+        env |= {v: str(cfg.blas_threads) for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                                                    "MKL_NUM_THREADS")}
+    args = json.dumps({"n": n, "seed": cfg.seed, "bow_dim": cfg.bow_dim,
+                       "restarts": cfg.restarts, "cache": str(cache_dir)})
+    out = subprocess.run([sys.executable, "-m", "experiments.benchmark_gp", "--child", args],
+                         env=env, capture_output=True, text=True, check=False)
+    if out.returncode != 0:
+        raise RuntimeError(f"fresh-process GP fit (N = {n}) failed:\n{out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _child(args: str) -> None:
+    """The fresh process of `fresh_process_fit`: prints {"first_s", "second_s"} as JSON."""
+    a = json.loads(args)
+    results.enable_compilation_cache(a["cache"])
+    x, y, blocks = make_data(a["n"], a["seed"], a["bow_dim"])
+    times = []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        gpenv.fit(x, y, blocks, restarts=a["restarts"], seed=a["seed"])
+        times.append(time.perf_counter() - t0)
+    print(json.dumps({"first_s": times[0], "second_s": times[1]}))
+
+
+def cold_start(n: int, cfg: Config, sklearn_s: float) -> dict:
+    """Table `cold_start`: two fresh processes on one cache, first empty."""
+    with tempfile.TemporaryDirectory(prefix="gp_cache_") as cache:
+        first = fresh_process_fit(n, cfg, pathlib.Path(cache))
+        second = fresh_process_fit(n, cfg, pathlib.Path(cache))
+    return {"cold_s": first["first_s"], "second_process_s": second["first_s"],
+            "warm_s": second["second_s"], "sklearn_s": sklearn_s,
+            "speedup_second_process": sklearn_s / second["first_s"],
+            "speedup_cold": sklearn_s / first["first_s"]}
+
+
 def _init(fitted):
     """gpenv's data-driven initial guess (normalised units), given to sklearn as its start."""
     init = fitted.info.init_params
@@ -229,7 +288,7 @@ def _init(fitted):
 def main(cfg: Config) -> dict:
     t0 = time.perf_counter()
     limits = threadpoolctl.threadpool_limits(cfg.blas_threads, "blas") if cfg.blas_threads else nullcontext()
-    table = {}
+    table, cold = {}, {}
     with limits:
         for n in cfg.sizes:
             table[f"N{n}"] = benchmark_size(n, cfg, with_sklearn=True)
@@ -237,9 +296,15 @@ def main(cfg: Config) -> dict:
         for n in cfg.large_sizes:
             table[f"N{n}"] = benchmark_size(n, cfg, with_sklearn=False)
             print(f"N={n}: {_summary(table[f'N{n}'])}", flush=True)
+        for n in cfg.cold_sizes:
+            cold[f"n{n}"] = cold_start(n, cfg, table[f"N{n}"]["sklearn_s"])
+            print(f"N={n} fresh processes: " + ", ".join(
+                f"{k}={v:.4g}" for k, v in cold[f"n{n}"].items()), flush=True)
     out = pathlib.Path(cfg.out) / EXPERIMENT / cfg.preset
     results.write_metrics(out, experiment=EXPERIMENT, preset=cfg.preset, seeds=[cfg.seed],
-                          runtime_s=time.perf_counter() - t0, tables={"fit_speed": table}, config=cfg)
+                          runtime_s=time.perf_counter() - t0, tables={"fit_speed": table,
+                                                                    "cold_start": cold},
+                          config=cfg)
     return table
 
 
@@ -249,4 +314,7 @@ def _summary(row: dict) -> str:
 
 
 if __name__ == "__main__":
-    main(results.preset_cli(PRESETS, "quick", __doc__))
+    if sys.argv[1:2] == ["--child"]:
+        _child(sys.argv[2])
+        sys.exit(0)
+    main(results.preset_cli(PRESETS, "quick", __doc__, compile_cache=False))

@@ -10,6 +10,7 @@ import importlib.metadata
 import json
 import math
 import pathlib
+import os
 import shlex
 import sys
 from typing import Any, Mapping, TypeVar
@@ -36,14 +37,14 @@ def command_line() -> str:
     return " ".join([prog, *map(shlex.quote, sys.argv[1:])])
 
 
-def _clean(x: Any) -> Any:
+def json_safe(x: Any) -> Any:
     """JSON-safe values: numpy to Python, NaN/inf to None (JSON has no NaN)."""
     if isinstance(x, Mapping):
-        return {str(k): _clean(v) for k, v in x.items()}
+        return {str(k): json_safe(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
+        return [json_safe(v) for v in x]
     if isinstance(x, np.ndarray):
-        return _clean(x.tolist())
+        return json_safe(x.tolist())
     if isinstance(x, (np.generic,)):
         x = x.item()
     if isinstance(x, float) and not math.isfinite(x):
@@ -73,28 +74,65 @@ def write_metrics(out_dir: pathlib.Path, *, experiment: str, preset: str, seeds,
         record["config"] = dataclasses.asdict(config)
     if extra:
         record.update(extra)
-    path.write_text(json.dumps(_clean(record), indent=1) + "\n")
+    path.write_text(json.dumps(json_safe(record), indent=1) + "\n")
     return path
 
 
 def preset_cli(presets: Mapping[str, tuple[str, T]], default: str, description: str,
-               args: list[str] | None = None) -> T:
+               args: list[str] | None = None, compile_cache: bool = True) -> T:
     """`python -m experiments.x [PRESET] [--field value ...]`; PRESET defaults to `default`.
 
     Every field of the preset's config can be overridden on the command line; `--help` lists them
     with their docstrings and units. A training CLI (a config with `tracking.OptimiserFields`)
     joins its multi-host run here, right after parsing and before any JAX computation
-    (`tracking.init_distributed`).
+    (`tracking.init_distributed`). With `compile_cache` (off for the benchmarks, which time
+    compilation themselves) the persistent compilation cache is enabled unless the command line
+    says `--no-compile-cache`.
     """
     argv = list(sys.argv[1:] if args is None else args)
+    use_cache = compile_cache and NO_COMPILE_CACHE not in argv
+    if compile_cache:
+        argv = [a for a in argv if a != NO_COMPILE_CACHE]
     if not argv or argv[0].startswith("-") and argv[0] not in ("-h", "--help"):
         argv = [default, *argv]
-    cfg = tyro.extras.overridable_config_cli(dict(presets), prog=_prog(), description=description,
+    cfg = tyro.extras.overridable_config_cli(dict(presets), prog=_prog(),
+                                             description=description + (CACHE_HELP if compile_cache else ""),
                                              args=argv)
+    if use_cache:
+        enable_compilation_cache()
     from experiments import tracking  # lazily: results itself needs no JAX
     if isinstance(cfg, tracking.OptimiserFields):
         tracking.init_distributed(cfg)
     return cfg
+
+
+NO_COMPILE_CACHE = "--no-compile-cache"
+CACHE_HELP = ("\n\nCompiled XLA programs are kept in JAX's persistent compilation cache "
+              "(PREDICTIVE_SENSING_CACHE/jax, default ~/.cache/predictive-sensing/jax), so a second "
+              f"process skips compilation; {NO_COMPILE_CACHE} (before or after the preset) turns it off.")
+
+
+def cache_root() -> pathlib.Path:
+    """The project's cache folder: PREDICTIVE_SENSING_CACHE, else ~/.cache/predictive-sensing."""
+    return pathlib.Path(os.environ.get("PREDICTIVE_SENSING_CACHE",
+                                       pathlib.Path.home() / ".cache" / "predictive-sensing"))
+
+
+def enable_compilation_cache(folder: str | os.PathLike | None = None) -> pathlib.Path:
+    """Turn on JAX's persistent compilation cache in `folder` (default `cache_root()/jax`).
+
+    A CLI calls this once at start-up; the libraries never do (importing them changes no global
+    JAX setting). Every compiled program is kept, however short its compilation, because the
+    GP fit and the trackers compile many small ones whose sum is the cold-start cost.
+    """
+    import jax
+
+    path = pathlib.Path(folder) if folder is not None else cache_root() / "jax"
+    path.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return path
 
 
 def is_writer() -> bool:

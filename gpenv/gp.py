@@ -15,7 +15,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.linalg
 from jax.scipy.linalg import cho_solve, solve_triangular
 
 from gpenv.kernels import (
@@ -86,22 +85,16 @@ def nll_from_cholesky(L, y):
     return nll, alpha
 
 
-def _potri_bytes(L: np.ndarray) -> np.ndarray:
-    inv, _ = scipy.linalg.lapack.dpotri(np.asarray(L, np.float64), lower=1)
-    # Returned as raw bytes: callbacks run on an XLA thread where the (thread-local) x64 scope
-    # is off, and JAX would silently canonicalise a float64 result to float32 there.
-    return np.ascontiguousarray(inv).view(np.uint8).reshape(*inv.shape, 8)
-
-
 def lower_inverse_from_cholesky(L):
     """Lower triangle of K^-1 (zeros above) from the lower factor L of K, (N, N).
 
-    LAPACK ``potri`` (via a host callback: JAX wraps potrf but not potri) costs 2/3 N^3 flops,
-    a third of ``cho_solve(L, I)``, and it is the dearest step of a gradient evaluation.
+    Two triangular solves against the identity (`cho_solve(L, I)`), the dearest step of a
+    gradient evaluation. Plain XLA on purpose: a LAPACK ``potri`` host callback would do a third
+    of the flops but was slower here (its copies through the host) and, like every host
+    callback, keeps the fit out of JAX's persistent compilation cache.
     """
-    raw = jax.ShapeDtypeStruct((*L.shape, 8), jnp.uint8)
-    raw = jax.pure_callback(_potri_bytes, raw, L, vmap_method="sequential")
-    return jnp.tril(jax.lax.bitcast_convert_type(raw, jnp.float64))
+    eye = jnp.eye(L.shape[-1], dtype=L.dtype)
+    return jnp.tril(cho_solve((L, True), eye))
 
 
 def constrain(u, noise_floor: float = 0.0, xp=jnp):

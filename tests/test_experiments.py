@@ -63,8 +63,27 @@ def test_cli_rejects_bad_values(args, match, capsys):
 
 
 def test_cli_default_preset_is_quick():
-    cfg = results.preset_cli(moving_sensor.PRESETS, "quick", "doc", args=["--steps", "7"])
+    cfg = results.preset_cli(moving_sensor.PRESETS, "quick", "doc",
+                             args=["--steps", "7", "--no-compile-cache"])
     assert cfg.preset == "quick" and cfg.steps == 7 and cfg.features == 8
+
+
+def test_cli_enables_the_compilation_cache_and_importing_the_libraries_does_not(tmp_path):
+    """The CLIs turn on JAX's persistent compilation cache in PREDICTIVE_SENSING_CACHE/jax
+    (off with --no-compile-cache); importing dtrack, gpenv, sims or planner changes no setting."""
+    import subprocess
+    import sys
+    code = ("import sys, jax, dtrack, gpenv, sims, planner\n"
+            "from experiments import results, moving_sensor\n"
+            "before = jax.config.jax_compilation_cache_dir\n"
+            "results.preset_cli(moving_sensor.PRESETS, 'quick', 'doc', args=sys.argv[1:])\n"
+            "print(before, jax.config.jax_compilation_cache_dir)")
+    env = {**__import__("os").environ, "PREDICTIVE_SENSING_CACHE": str(tmp_path)}
+    outs = [subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True,
+                           check=True, env=env).stdout.split()
+            for args in ([], ["smoke", "--no-compile-cache"])]
+    assert outs[0] == ["None", str(tmp_path / "jax")]
+    assert outs[1] == ["None", "None"]
 
 
 def test_materialise_pads_chunks_to_one_shape_and_keeps_values():
