@@ -525,11 +525,85 @@ def benchmark_gp() -> str:
                          seconds(sk) if sk is not None else "not run",
                          f"{num(r.get('speedup'), 1)}x ({num(r.get('speedup_cold'), 1)}x)" if sk is not None else "-",
                          f"{r['nll_gap']:.0e}" if isinstance(r.get("nll_gap"), (int, float)) else "-"])
-        return table(["N", "gpenv fit, warm (cold)", "scikit-learn fit", "speedup, warm (cold)",
-                      "NLL gap (nats)"], rows)
+        out = table(["N", "gpenv fit, warm (cold)", "scikit-learn fit", "speedup, warm (cold)",
+                     "NLL gap (nats)"], rows)
+        cs = get(m, "tables", "cold_start") or {}
+        if cs:
+            rows = [[k.lstrip("n"), seconds(r.get("cold_s")), seconds(r.get("second_process_s")),
+                     seconds(r.get("warm_s")), seconds(r.get("sklearn_s")),
+                     f"{num(r.get('speedup_second_process'), 1)}x"] for k, r in cs.items()]
+            out += ("\n\nFresh processes sharing the persistent compilation cache the CLIs enable "
+                    "(table `cold_start`):\n\n" + table(
+                        ["N", "first process (empty cache)", "second process", "warm",
+                         "scikit-learn", "speedup, second process"], rows))
+        return out
 
     return block(load("benchmark_gp"), path, body,
                  "The same 5-parameter Matérn 3/2 model on both sides; cold times include JAX compilation.")
+
+
+def planning() -> str:
+    path = "results/planning/quick/metrics.json"
+
+    def body(m):
+        cr = get(m, "tables", "crossing") or {}
+        rows = []
+        for name, r in cr.items():
+            ci = r.get("collision_ci95") or [None, None]
+            rows.append([name, f"{num(r.get('collision_rate'), 3)} [{num(ci[0], 2)}, {num(ci[1], 2)}]",
+                         num(r.get("success_rate"), 3), num(r.get("time_to_goal"), 1),
+                         num(r.get("path_length"), 1), str(r.get("episodes", "-"))])
+        out = ("Crossing: the robot plans with space-time A* on each predictor's cost volume.\n\n"
+               + table(["predictor", "collision rate [95%]", "success rate", "time to goal (steps)",
+                        "path length (cells)", "episodes"], rows))
+        env = get(m, "tables", "envelope") or {}
+        if env:
+            out += "\n\nEnvelope-aware paths in the rendered park (real ORB/PnP localiser on rendered views):\n\n"
+            out += table(["path", "predicted failure fraction", "actual failure fraction",
+                          "length (m)"],
+                         [[k, num(r.get("predicted_failure_frac")), num(r.get("actual_failure_frac")),
+                           num(r.get("path_length"), 1)] for k, r in env.items()])
+        cal = get(m, "tables", "calibration") or {}
+        if cal:
+            out += "\n\nCalibration on visible cells of held-out blanked steps (before / after temperature scaling):\n\n"
+            out += table(["model", "ECE", "ECE, occupied or predicted", "NLL", "blanked F1",
+                          "filter step"],
+                         [[k, f"{num(r.get('ece'), 4)} / {num(r.get('ece_ts'), 4)}",
+                           f"{num(r.get('ece_occupied'))} / {num(r.get('ece_occupied_ts'))}",
+                           f"{num(r.get('nll'), 4)} / {num(r.get('nll_ts'), 4)}",
+                           num(r.get("f1_blanked")),
+                           f"{num(r.get('step_ms'), 1)} ms"] for k, r in cal.items()])
+        return out
+
+    return block(load("planning"), path, body,
+                 "Beyond the thesis (its chapter 7 future work); the crossing world is simulated and "
+                 "the park is rendered, stand-ins for real traffic and a real park.")
+
+
+def planning_summary() -> str:
+    path = "results/planning/quick/metrics.json"
+
+    def body(m):
+        t = get(m, "tables") or {}
+        cr, env, cal = t.get("crossing", {}), t.get("envelope", {}), t.get("calibration", {})
+        g = lambda d, r, c, k=3: num(get(d, r, c), k)
+        rows = [["crossing: collision rate (success rate)",
+                 f"current scan {g(cr, 'current_scan', 'collision_rate')} "
+                 f"({g(cr, 'current_scan', 'success_rate')})",
+                 f"deep tracker {g(cr, 'deep_tracker', 'collision_rate')} "
+                 f"({g(cr, 'deep_tracker', 'success_rate')})",
+                 f"oracle {g(cr, 'oracle', 'collision_rate')} ({g(cr, 'oracle', 'success_rate')})"],
+                ["park: path fraction where the real localiser fails",
+                 f"shortest {g(env, 'shortest', 'actual_failure_frac')}",
+                 f"envelope-aware {g(env, 'envelope_aware', 'actual_failure_frac')}", "-"],
+                ["calibration: ECE on visible cells",
+                 f"one tracker {g(cal, 'single', 'ece', 4)}",
+                 f"4-tracker ensemble {g(cal, 'ensemble', 'ece', 4)}", "-"]]
+        return table(["study", "reference", "with predictions", "bound"], rows)
+
+    return block(load("planning"), path, body,
+                 "Beyond the thesis (its chapter 7 future work), in a simulated crossing world and "
+                 "the rendered park.")
 
 
 def benchmark_dynconv() -> str:
@@ -566,6 +640,8 @@ TABLES: dict[str, Callable[[], str]] = {
     "road_layout": road_layout,
     "localisation": localisation,
     "localisation_seed1": localisation_seed1,
+    "planning": planning,
+    "planning_summary": planning_summary,
     "benchmark_tracking": benchmark_tracking,
     "benchmark_gp": benchmark_gp,
     "benchmark_dynconv": benchmark_dynconv,
