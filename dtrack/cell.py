@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from dtrack.configs import LayerSpec, TrackerConfig
-from dtrack.conv import conv2d, conv2d_one_map
+from dtrack.conv import add_bias, conv2d, conv2d_one_map
 from dtrack.dynconv import dynamic_conv
 from dtrack.layout_net import init_layout_net, layout_context
 
@@ -78,7 +78,7 @@ def gru_step(params: Params, h: jax.Array, x: jax.Array, spec: LayerSpec,
     """
     c, ctx = spec.features, ctx or {}
     gates = conv2d((x, h), params["w_gates"], spec.dilation)
-    gates = jax.nn.sigmoid(gates + params["b_gates"] + ctx.get("b_gates", 0.0))
+    gates = jax.nn.sigmoid(add_bias(gates, params["b_gates"], ctx.get("b_gates")))
     f, r = gates[..., :c], gates[..., c:]
     z = (x, r * h)
     if "kernels" in ctx:
@@ -86,13 +86,13 @@ def gru_step(params: Params, h: jax.Array, x: jax.Array, spec: LayerSpec,
         cand = jnp.tanh(dynamic_conv(conv2d(z, params["w_mix"]), kernels, spec.dilation))
     else:
         cand = conv2d(z, params["w_cand"], spec.dilation)
-        cand = jnp.tanh(cand + params["b_cand"] + ctx.get("b_cand", 0.0))
+        cand = jnp.tanh(add_bias(cand, params["b_cand"], ctx.get("b_cand")))
     return f * h + (1.0 - f) * cand
 
 
 def rnn_step(params: Params, h: jax.Array, x: jax.Array, spec: LayerSpec) -> jax.Array:
     """Original Deep Tracking recurrent layer: h' = sigmoid(W * [x, h] + b)."""
-    return jax.nn.sigmoid(conv2d((x, h), params["w"], spec.dilation) + params["b"])
+    return jax.nn.sigmoid(add_bias(conv2d((x, h), params["w"], spec.dilation), params["b"]))
 
 
 def layer_step(params: Params, h: jax.Array, x: jax.Array, spec: LayerSpec,
@@ -146,7 +146,7 @@ def cell_update(params: Params, hs: tuple[jax.Array, ...], x: jax.Array,
     inp = x
     if cfg.encoder_features:
         enc = params["encoder"]
-        inp = jax.nn.sigmoid(conv2d(inp, enc["w"]) + enc["b"])
+        inp = jax.nn.sigmoid(add_bias(conv2d(inp, enc["w"]), enc["b"]))
     new = []
     ctx = ctx or (None,) * len(cfg.layers)
     for p, h, spec, c in zip(params["layers"], hs, cfg.layers, ctx):

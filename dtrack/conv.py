@@ -172,6 +172,16 @@ def conv2d(x: jax.Array | tuple[jax.Array, ...], w: jax.Array, dilation: int = 1
 _CUSTOM = [True]  # read at trace time by conv2d and conv2d_one_map
 
 
+def add_bias(x: jax.Array, *biases: jax.Array | None) -> jax.Array:
+    """x plus each bias, broadcast explicitly to x's shape: a per-map `(C,)`, per-pixel
+    `(H, W, C)` or full bias (None skipped). Explicit, so the code runs under
+    `jax_numpy_rank_promotion='raise'`."""
+    for b in biases:
+        if b is not None:
+            x = x + jnp.broadcast_to(b, x.shape)
+    return x
+
+
 @contextlib.contextmanager
 def lax_gradients():
     """Inside this context, `conv2d` and `conv2d_one_map` trace as plain `conv2d_reference`

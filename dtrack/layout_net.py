@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 
 from dtrack.configs import TrackerConfig
-from dtrack.conv import conv2d
+from dtrack.conv import add_bias, conv2d
 
 Params = dict
 
@@ -90,11 +90,11 @@ def layout_context(params: Params, layout: jax.Array, cfg: TrackerConfig) -> tup
     """
     feats = layout
     for conv in params["trunk"]:
-        feats = jax.nn.relu(conv2d(feats, conv["w"]) + conv["b"])
+        feats = jax.nn.relu(add_bias(conv2d(feats, conv["w"]), conv["b"]))
     out = []
     scale = cfg.dynamic_init_scale if cfg.dynamic == "kernels" else 1.0
     for head, spec in zip(params["heads"], cfg.layers):
-        y = scale * conv2d(feats, head["w"]) + head["b"]
+        y = add_bias(scale * conv2d(feats, head["w"]), head["b"])
         c = spec.features
         if cfg.dynamic == "biases":
             out.append({"b_gates": y[..., :2 * c], "b_cand": y[..., 2 * c:]})

@@ -36,9 +36,9 @@ def _classify(prob, target, mask, threshold):
     shapes = {"prob": jnp.shape(prob), "target": jnp.shape(target), "mask": jnp.shape(mask)}
     if len(set(shapes.values())) != 1 or jnp.ndim(prob) < 2:
         raise ValueError(f"prob, target and mask must share one shape (..., H, W), got {shapes}")
-    visible = jnp.asarray(mask) > 0.5
-    pred = jnp.asarray(prob) > threshold
-    true = jnp.asarray(target) > 0.5
+    visible = jnp.asarray(mask, jnp.float32) > 0.5  # bool, int or float inputs alike
+    pred = jnp.asarray(prob, jnp.float32) > threshold
+    true = jnp.asarray(target, jnp.float32) > 0.5
     return visible & pred & true, visible & pred & ~true, visible & ~pred & true, visible
 
 

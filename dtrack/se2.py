@@ -30,12 +30,13 @@ def rotation(theta):
 
 def to_parent(pose, points):
     """Points `(..., 2)` given in the frame of `pose (3,)` -> coordinates in the parent frame."""
-    return points @ rotation(pose[2]).T + pose[:2]
+    rotated = points @ rotation(pose[2]).T
+    return rotated + jnp.broadcast_to(pose[:2], rotated.shape)
 
 
 def to_local(pose, points):
     """Points `(..., 2)` in the parent frame -> coordinates in the frame of `pose (3,)`."""
-    return (points - pose[:2]) @ rotation(pose[2])
+    return (points - jnp.broadcast_to(pose[:2], points.shape)) @ rotation(pose[2])
 
 
 def compose(a, b):
@@ -88,7 +89,7 @@ def from_ros(pose):
     pose = jnp.asarray(pose)
     flip = jnp.asarray([1.0, -1.0, -1.0][: pose.shape[-1]], pose.dtype if
                        jnp.issubdtype(pose.dtype, jnp.floating) else jnp.float32)
-    return pose * flip
+    return pose * flip.reshape((1,) * (pose.ndim - 1) + flip.shape)
 
 
 to_ros = from_ros  # the map is its own inverse

@@ -42,7 +42,7 @@ import numpy as np
 from dtrack import filter as dt
 from dtrack import metrics as _metrics
 from dtrack.configs import TrackerConfig
-from dtrack.conv import conv2d_reference
+from dtrack.conv import add_bias, conv2d_reference
 from dtrack.losses import masked_bce
 from dtrack.train import FitResult, TrainConfig, fit
 
@@ -148,8 +148,8 @@ def apply_head(params: dict, head: HeadConfig, feats: jax.Array,
     both)."""
     x = feats
     if head.kind == "mlp":
-        x = jax.nn.sigmoid(conv(x, params["hidden"]["w"]) + params["hidden"]["b"])
-    logits = conv(x, params["out"]["w"]) + params["out"]["b"]
+        x = jax.nn.sigmoid(add_bias(conv(x, params["hidden"]["w"]), params["hidden"]["b"]))
+    logits = add_bias(conv(x, params["out"]["w"]), params["out"]["b"])
     return logits[..., 0] if head.binary else logits
 
 
@@ -159,7 +159,7 @@ def class_weights(labels, mask, num_classes: int = 4) -> jax.Array:
     with `n_k` the masked cells of class k and N all masked cells; 0 for a class that never occurs
     (it never enters the loss). Only ratios matter: `weighted_cross_entropy` divides by the sum of
     the weights it applies. labels, mask: `(...)` int classes and {0, 1}."""
-    sel = jnp.asarray(mask) > 0.5
+    sel = jnp.asarray(mask, jnp.float32) > 0.5
     counts = jnp.zeros(num_classes, jnp.float32).at[jnp.where(sel, labels, 0).ravel()].add(
         sel.ravel().astype(jnp.float32))
     total = jnp.sum(counts)
@@ -170,10 +170,10 @@ def weighted_cross_entropy(logits: jax.Array, labels: jax.Array, mask: jax.Array
                            weights: jax.Array | None = None) -> jax.Array:
     """`sum_i m_i w_{c_i} CE_i / sum_i m_i w_{c_i}` (Torch's weighted ClassNLL mean); 0 with no
     counted cell. logits `(..., K)`, labels `(...)` int (anything where mask is 0), mask `(...)`."""
-    sel = jnp.asarray(mask) > 0.5
+    sel = jnp.asarray(mask, jnp.float32) > 0.5
     safe = jnp.where(sel, labels, 0)
     nll = -jnp.take_along_axis(jax.nn.log_softmax(logits), safe[..., None], -1)[..., 0]
-    w = sel * (1.0 if weights is None else jnp.asarray(weights)[safe])
+    w = sel.astype(jnp.float32) * (1.0 if weights is None else jnp.asarray(weights)[safe])
     return jnp.sum(jnp.where(sel, w * nll, 0.0)) / jnp.maximum(jnp.sum(w), 1e-12)
 
 
@@ -298,7 +298,7 @@ def train_head(key: jax.Array, cfg: TrackerConfig, head: HeadConfig, tracker: di
 # ----------------------------------------------------------------------------- scores
 def confusion_matrix(pred, labels, mask, num_classes: int = 4) -> jax.Array:
     """`(K, K)` int32 counts of counted cells, row = true class, column = predicted class."""
-    sel = (jnp.asarray(mask) > 0.5).ravel()
+    sel = (jnp.asarray(mask, jnp.float32) > 0.5).ravel()
     idx = jnp.where(sel, jnp.asarray(labels).ravel() * num_classes + jnp.asarray(pred).ravel(), 0)
     counts = jnp.zeros(num_classes * num_classes, jnp.int32).at[idx].add(sel.astype(jnp.int32))
     return counts.reshape(num_classes, num_classes)

@@ -325,7 +325,8 @@ def make_train_step(loss_fn: LossFn, tx: optax.GradientTransformation, log_every
     def train_step(state: TrainState, batch: PyTree):
         key = jax.random.fold_in(state.key, state.step)
         (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch, key)
-        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        with jax.numpy_dtype_promotion("standard"):  # optax mixes float decays, int32 counts
+            updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         step = state.step + 1
         grad_norm = optax.tree.norm(grads)

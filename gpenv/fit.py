@@ -66,7 +66,8 @@ def lbfgs_minimise(u0, d2, y, *, kernel: str, noise_floor: float, max_iter: int,
     def step(carry):
         u, state, _, _, k, evals = carry
         f, g = value_and_grad(u, state=state)
-        updates, state = opt.update(g, state, u, value=f, grad=g, value_fn=fun)
+        with jax.numpy_dtype_promotion("standard"):  # optax mixes float and int32 scalars
+            updates, state = opt.update(g, state, u, value=f, grad=g, value_fn=fun)
         u = optax.apply_updates(u, updates)
         f_new = optax.tree.get(state, "value")
         g_new = optax.tree.get(state, "grad")
@@ -95,7 +96,8 @@ def adam_screen(u0, d2, y, *, kernel: str, noise_floor: float, steps: int, learn
 
     def step(carry, _):
         u, state = carry
-        updates, state = opt.update(grad(u), state, u)
+        with jax.numpy_dtype_promotion("standard"):  # optax's Adam: float decay ** int32 count
+            updates, state = opt.update(grad(u), state, u)
         return (optax.apply_updates(u, updates), state), None
 
     (u, _), _ = jax.lax.scan(step, (u0, opt.init(u0)), None, length=steps)

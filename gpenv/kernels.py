@@ -295,7 +295,7 @@ def self_sq_dists(x, blocks: Blocks):
     rounding is not), with an exact zero diagonal."""
     d2 = block_sq_dists(x, x, blocks)
     d2 = 0.5 * (d2 + jnp.swapaxes(d2, 1, 2))
-    return d2 * (1.0 - jnp.eye(x.shape[0], dtype=d2.dtype))
+    return d2 * (1.0 - jnp.eye(x.shape[0], dtype=d2.dtype))[None]
 
 
 def scaled_from_sq_dists(d2, lengthscales):

@@ -160,7 +160,7 @@ def _dynamic_objects(u, params: CrossingParams, start):
     def one(u):
         lo = jnp.array([params.start_x + 2.0, -params.region_half_width])
         hi = jnp.array([params.goal_x - 2.0, params.region_half_width])
-        cross = lo + u[:, :2] * (hi - lo)
+        cross = lo[None] + u[:, :2] * (hi - lo)[None]
         t_cross = 1.0 + u[:, 2] * (params.cross_time_max - 1.0)
         side = jnp.where(u[:, 3] < 0.5, 1.0, -1.0)
         heading = side * jnp.pi / 2 + (2.0 * u[:, 4] - 1.0) * params.cross_angle
@@ -168,7 +168,7 @@ def _dynamic_objects(u, params: CrossingParams, start):
         vel = jnp.stack([jnp.cos(heading), jnp.sin(heading)], -1) * speed[:, None]
         pos = cross - vel * t_cross[:, None]
         # clear of the robot for the first 3 steps, whatever it does (it moves <= 1.5 per step)
-        gap = _closest_approach(pos - start, vel, 0.0, 3.0)
+        gap = _closest_approach(pos - start[None], vel, 0.0, 3.0)
         ok = gap > params.object_radius + params.robot_radius + params.start_clearance
         both, _ = _first(jnp.concatenate([pos, vel], -1), ok, jnp.concatenate([pos[0], vel[0]]))
         return both, jnp.any(ok)
@@ -183,10 +183,10 @@ def _static_objects(u, params: CrossingParams, start, goal):
     def one(u):
         lo = jnp.array([params.start_x - 2.0, -params.static_half_width])
         hi = jnp.array([params.goal_x + 2.0, params.static_half_width])
-        pos = lo + u * (hi - lo)
+        pos = lo[None] + u * (hi - lo)[None]
         clear = params.object_radius + params.robot_radius + params.start_clearance
-        ok = (jnp.linalg.norm(pos - start, axis=-1) > clear) & (
-            jnp.linalg.norm(pos - goal, axis=-1) > clear)
+        ok = (jnp.linalg.norm(pos - start[None], axis=-1) > clear) & (
+            jnp.linalg.norm(pos - goal[None], axis=-1) > clear)
         return _first(pos, ok, pos[0])
 
     return jax.vmap(one)(u)
@@ -248,7 +248,7 @@ def _frame(state: State, ego, cfg, params) -> Frame:
 def swept_collision(p0, p1, c0, c1, valid, radius):
     """Whether a disc moving linearly from `p0` to `p1 (2,)` overlaps, at any moment of the step,
     any valid disc moving from `c0` to `c1 (N, 2)`; `radius` is the sum of the two radii."""
-    gap = _closest_approach(c0 - p0, (c1 - c0) - (p1 - p0), 0.0, 1.0)
+    gap = _closest_approach(c0 - p0[None], (c1 - c0) - (p1 - p0)[None], 0.0, 1.0)
     return jnp.any(valid & (gap < radius))
 
 

@@ -404,7 +404,7 @@ def _obstacle_speeds(cfg, params, xy, heading, v, active, route, ghost):
     ahead = beside & (dx > 0) & (gap < _table(cfg, params.lookahead)[:, None])
     prio = jnp.where(jnp.asarray(ped), 3.0, jnp.where(route.sigma == 0, 2.0, 1.5 - route.sigma / 2))
     index = jnp.arange(n)
-    wins = (prio[:, None] > prio[None]) | ((prio[:, None] == prio[None]) & (index[:, None] < index))
+    wins = (prio[:, None] > prio[None]) | ((prio[:, None] == prio[None]) & (index[:, None] < index[None]))
     respects = ahead & ~(ahead.T & wins) & ~ghost[:, None]
     lead_v = jnp.maximum(v[None, :] * jnp.cos(rel), 0.0)
     b = _table(cfg, params.decel)[:, None]
@@ -472,7 +472,8 @@ def _advance(key, state: State, cfg: IntersectionConfig, params: IntersectionPar
     room = _table(cfg, params.standstill) + route.v_des**2 / (2 * _table(cfg, params.decel))
     ready = ~state.active & (state.spawn_wait <= 0) & (clear > room)
     length = route.length
-    near = jnp.linalg.norm(xy[:, None] - xy[None], axis=-1) < (length[:, None] + length) / 2 + room
+    near = (jnp.linalg.norm(xy[:, None] - xy[None], axis=-1)
+            < (length[:, None] + length[None]) / 2 + room[None])
     earlier = jnp.asarray(np.tril(np.ones((n, n), bool), -1))  # j < i
     enter = ready & ~jnp.any(near & ready[None, :] & earlier, -1)
     done = state.active & (s_new >= route_lengths(route)[2])
@@ -529,23 +530,24 @@ def _static_layout(params: IntersectionParams):
 def _rect_cover(points, centres, heading, length, width, margin):
     """Whether each point `(H, W, 2)` lies within `margin` of each rectangle `(R,)`:
     `(H, W, R)` bool."""
-    d = points[..., None, :] - centres  # (H, W, R, 2)
-    c, s = jnp.cos(heading), jnp.sin(heading)
+    d = points[..., None, :] - centres[None, None]  # (H, W, R, 2)
+    c, s = jnp.cos(heading)[None, None], jnp.sin(heading)[None, None]
     lx, ly = d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c
-    ex = jnp.maximum(jnp.abs(lx) - length / 2, 0.0)
-    ey = jnp.maximum(jnp.abs(ly) - width / 2, 0.0)
+    ex = jnp.maximum(jnp.abs(lx) - (length / 2)[None, None], 0.0)
+    ey = jnp.maximum(jnp.abs(ly) - (width / 2)[None, None], 0.0)
     return ex**2 + ey**2 <= margin**2
 
 
 def _circle_cover(points, centres, radii, margin):
-    d2 = jnp.sum((points[..., None, :] - centres) ** 2, -1)  # (H, W, K)
-    return d2 <= (radii + margin) ** 2
+    d2 = jnp.sum((points[..., None, :] - centres[None, None]) ** 2, -1)  # (H, W, K)
+    return d2 <= ((radii + margin) ** 2)[None, None]
 
 
 def _labels(cover, shape_class, shape_moving):
     """Covers `(H, W, S)` -> (target, classes, dynamic), `(H, W)` each."""
-    classes = jnp.max(jnp.where(cover, shape_class, BACKGROUND), -1, initial=BACKGROUND)
-    dynamic = jnp.any(cover & shape_moving, -1)
+    classes = jnp.max(jnp.where(cover, shape_class[None, None], BACKGROUND), -1,
+                      initial=BACKGROUND)
+    dynamic = jnp.any(cover & shape_moving[None, None], -1)
     return (classes > 0).astype(jnp.float32), classes.astype(jnp.int32), dynamic
 
 
@@ -587,8 +589,8 @@ def observe(state: State, cfg: IntersectionConfig, params: IntersectionParams,
     cells = geometry.to_parent(pose, jnp.asarray(geometry.cell_centres(cfg.grid)))
     margin = params.truth_margin * cfg.cell_size
     cover = jnp.concatenate([
-        _rect_cover(cells, r_xy, r_head, r_len, r_wid, margin) & r_valid,
-        _circle_cover(cells, c_xy, c_rad, margin) & c_valid], -1)
+        _rect_cover(cells, r_xy, r_head, r_len, r_wid, margin) & r_valid[None, None],
+        _circle_cover(cells, c_xy, c_rad, margin) & c_valid[None, None]], -1)
     moving = state.active & (state.v > params.moving_speed)
     shape_class = np.concatenate([KIND_CLASS[kinds[rect]], np.full(len(blocks), STATIC),
                                   KIND_CLASS[kinds[ped]], np.full(len(poles), STATIC)])

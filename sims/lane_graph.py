@@ -56,8 +56,9 @@ def point_at(graph: LaneGraph, lane, s):
     n = graph.points.shape[1]
     u = jnp.clip(s / graph.spacing, 0.0, n - 1.0)
     i0 = jnp.minimum(jnp.floor(u).astype(jnp.int32), n - 2)
-    frac = (u - i0)[..., None]
-    return graph.points[lane, i0] * (1.0 - frac) + graph.points[lane, i0 + 1] * frac
+    p0, p1 = graph.points[lane, i0], graph.points[lane, i0 + 1]
+    frac = jnp.broadcast_to((u - i0.astype(u.dtype))[..., None], p0.shape)
+    return p0 * (1.0 - frac) + p1 * frac
 
 
 def _cut(graph: LaneGraph, a, b, cut):
@@ -123,7 +124,8 @@ def spawn(key, graph: LaneGraph, n_slots: int, n_objects, speed, lead_steps: flo
         cand_lane = jax.random.categorical(kl, logits, shape=(n_candidates,))
         lo = graph.spawn[cand_lane, 0] - lead_steps * speed
         cand_s = jax.random.uniform(ks, (n_candidates,), minval=lo, maxval=graph.spawn[cand_lane, 1])
-        clash = (cand_lane[:, None] == lanes) & (jnp.abs(cand_s[:, None] - ss) < min_gap) & placed
+        clash = ((cand_lane[:, None] == lanes[None]) & (jnp.abs(cand_s[:, None] - ss[None]) < min_gap)
+                 & placed[None])
         ok = ~jnp.any(clash, -1)
         idx = jnp.argmax(ok)
         return (lanes.at[slot].set(cand_lane[idx]), ss.at[slot].set(cand_s[idx]),

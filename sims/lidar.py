@@ -97,14 +97,15 @@ def ray_circle_distances(directions, centres, radii, valid):
       (B, N) distances, `inf` for a miss; 0 where the origin lies inside the circle.
     """
     t_closest = directions @ centres.T  # (B, N) projection of each centre on each ray
-    miss2 = jnp.sum(centres**2, -1) - t_closest**2  # squared distance from centre to the line
-    half_chord = jnp.sqrt(jnp.maximum(radii**2 - miss2, 0.0))
+    r2 = (radii**2)[None]
+    miss2 = jnp.sum(centres**2, -1)[None] - t_closest**2  # squared distance from centre to the line
+    half_chord = jnp.sqrt(jnp.maximum(r2 - miss2, 0.0))
     t_near = t_closest - half_chord
-    hit = (miss2 <= radii**2) & (t_near >= 0.0)
-    inside = jnp.sum(centres**2, -1) < radii**2
+    hit = (miss2 <= r2) & (t_near >= 0.0)
+    inside = jnp.sum(centres**2, -1)[None] < r2
     dist = jnp.where(hit, t_near, jnp.inf)
     dist = jnp.where(inside, 0.0, dist)
-    return jnp.where(valid, dist, jnp.inf)
+    return jnp.where(valid[None], dist, jnp.inf)
 
 
 def _cross(a, b):
@@ -123,14 +124,14 @@ def ray_segment_distances(directions, segments, valid):
     Returns:
       (B, M) distances, `inf` for a miss.
     """
-    p, edge = segments[:, 0], segments[:, 1] - segments[:, 0]  # (M, 2)
+    p, edge = segments[None, :, 0], segments[None, :, 1] - segments[None, :, 0]  # (1, M, 2)
     u = directions[:, None, :]  # (B, 1, 2)
     denom = _cross(u, edge)  # (B, M)
     ok = jnp.abs(denom) > _EPS
     safe = jnp.where(ok, denom, 1.0)
     t = _cross(p, edge) / safe
-    s = _cross(p[None], u) / safe
-    hit = ok & (t >= 0.0) & (s >= 0.0) & (s <= 1.0) & valid
+    s = _cross(p, u) / safe
+    hit = ok & (t >= 0.0) & (s >= 0.0) & (s <= 1.0) & valid[None]
     return jnp.where(hit, t, jnp.inf)
 
 
@@ -181,7 +182,7 @@ def imperfect(key, ranges, drop_prob, max_range, range_noise=0.0, p_mixed=0.0, e
     edge = hit & (behind > ranges + edge_gap)
     mixed = edge & jax.random.bernoulli(k_mix, p_mixed, (n,))
     out = jnp.where(mixed, ranges + jax.random.uniform(k_frac, (n,)) * (behind - ranges), ranges)
-    out = out + range_noise * jax.random.normal(k_noise, (n,)) * hit
+    out = out + range_noise * jax.random.normal(k_noise, (n,)) * hit.astype(out.dtype)
     dropped = hit & jax.random.bernoulli(k_drop, drop_prob, (n,))
     out = jnp.where(dropped | ~hit, max_range, jnp.clip(out, 0.0, max_range))
     return out.astype(jnp.float32)
@@ -219,8 +220,9 @@ def unoccluded(grid: GridConfig, centres, radii, valid, classes=None) -> Unocclu
     """
     xy = cell_centres(grid)
     n = centres.shape[0]
-    d2 = (xy[..., :1] - centres[:, 0]) ** 2 + (xy[..., 1:] - centres[:, 1]) ** 2  # (H, W, N)
-    inside = (d2 <= radii**2) & valid
+    d2 = ((xy[..., :1] - centres[None, None, :, 0]) ** 2
+          + (xy[..., 1:] - centres[None, None, :, 1]) ** 2)  # (H, W, N)
+    inside = (d2 <= (radii**2)[None, None]) & valid[None, None]
     # A min-reduction over indices (not argmax + gather) is several times faster on CPU.
     first = jnp.min(jnp.where(inside, jnp.arange(n, dtype=jnp.int32), n), -1, initial=n)
     covered = first < n

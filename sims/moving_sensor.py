@@ -163,7 +163,7 @@ def _outside_motion_grid(key, cfg, params, pos, towards_centre: bool):
     cands = _uniform_square(key, (cfg.n_candidates,), params.world_half)
     ok = jnp.max(jnp.abs(cands), -1) > params.motion_half
     if towards_centre:
-        to_wp, to_centre = cands - pos, -pos
+        to_wp, to_centre = cands - pos[None], -pos
         norms = jnp.linalg.norm(to_wp, axis=-1) * jnp.linalg.norm(to_centre) + 1e-6
         ok &= to_wp @ to_centre / norms > 0.5
     # Fallback for the (~1e-30) case of no admissible draw: beyond the centre, seen from pos.
@@ -199,7 +199,7 @@ def _place_objects(key, cfg: MovingSensorConfig, params: MovingSensorParams):
     """Positions, velocities, valid and dynamic masks of `max_objects` slots, dynamic first."""
     k_n, k_slots = jax.random.split(key)
     n = jax.random.randint(k_n, (), params.n_objects_min, params.n_objects_max + 1)
-    n_dyn = jnp.round(n * params.dynamic_fraction).astype(jnp.int32) if cfg.dataset == 2 else 0
+    n_dyn = jnp.round(n.astype(jnp.float32) * params.dynamic_fraction).astype(jnp.int32) if cfg.dataset == 2 else 0
     slots = jnp.arange(cfg.max_objects)
     wanted, dynamic = slots < n, slots < n_dyn
     horizon = cfg.seq_len - 1.0
@@ -218,8 +218,8 @@ def _place_objects(key, cfg: MovingSensorConfig, params: MovingSensorParams):
         end = cands + v * horizon
         hard = _path_clear_of_box(cands, v * horizon, forbidden)
         hard &= jnp.max(jnp.abs(end), -1) <= params.world_half - r
-        gaps = _closest_approach(cands[:, None] - pos, v[:, None] - vel, horizon)  # (K, N)
-        soft = jnp.all((gaps >= 2 * r + params.object_gap) | ~placed, -1)
+        gaps = _closest_approach(cands[:, None] - pos[None], v[:, None] - vel[None], horizon)  # (K, N)
+        soft = jnp.all((gaps >= 2 * r + params.object_gap) | ~placed[None], -1)
         both = jnp.concatenate([cands, v], -1)
         best, ok_best = _first(both, hard & soft, jnp.zeros(4))
         fallback, ok_hard = _first(both, hard, jnp.zeros(4))

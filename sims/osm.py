@@ -380,7 +380,7 @@ def local_graph(data: dict, index, cfg: OsmConfig) -> lane_graph.LaneGraph:
     pts = geometry.to_local(pose, data["points"][safe].reshape(-1, 2)).reshape(
         ids.shape + data["points"].shape[1:])
     length = jnp.where(ok, data["length"][safe], 1.0)
-    reach = jnp.min(jnp.linalg.norm(pts - jnp.array([10.0, 0.0]), axis=-1), -1) < 25.0
+    reach = jnp.min(jnp.linalg.norm(pts - jnp.array([[[10.0, 0.0]]]), axis=-1), -1) < 25.0
     weight = jnp.where(ok, length * jnp.where(reach, 1.0, 0.05), 0.0)
     return lane_graph.LaneGraph(points=jnp.where(ok[:, None, None], pts, 1e4), length=length,
                                 succ=data["succ"][index], n_succ=data["n_succ"][index],

@@ -389,7 +389,7 @@ def _pad(a: np.ndarray, n: int, fill=0.0) -> np.ndarray:
 
 def _to_local(pose, pts):
     c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
-    d = pts - pose[:2]
+    d = pts - jnp.broadcast_to(pose[:2], pts.shape)
     return jnp.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
 
 
@@ -397,7 +397,7 @@ def _cast_one(n_beams, range_max, pose, segs, seg_cls, centres, radii, circ_cls)
     scene = lidar.Scene(_to_local(pose, centres), radii, circ_cls >= 0,
                         _to_local(pose, segs), seg_cls >= 0)
     ranges, hit = lidar.scan_with_hits(lidar.LidarConfig(n_beams, 360.0), scene, range_max)
-    classes = jnp.concatenate([circ_cls, seg_cls])[hit]
+    classes = jnp.concatenate([circ_cls, seg_cls.astype(circ_cls.dtype)])[hit]
     miss = ranges >= range_max
     return jnp.where(miss, jnp.inf, ranges), jnp.where(miss, -1, classes)
 

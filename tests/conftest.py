@@ -1,5 +1,21 @@
-"""Fixtures shared by the test modules."""
-import pytest
+"""Fixtures shared by the test modules, and strict JAX for the whole session.
+
+Strict JAX: implicit rank promotion raises and dtype promotion is strict, here and in every
+subprocess the tests start (the settings travel as environment variables), so a broadcast or a
+promotion the code did not spell out fails a test instead of passing silently. The library
+lets optax's updates run under standard promotion (optax mixes float decays with int32 step
+counts); everything else is explicit.
+"""
+import os
+
+os.environ["JAX_NUMPY_RANK_PROMOTION"] = "raise"
+os.environ["JAX_NUMPY_DTYPE_PROMOTION"] = "strict"
+
+import jax  # noqa: E402  (after the environment, which jax reads on import)
+import pytest  # noqa: E402
+
+jax.config.update("jax_numpy_rank_promotion", "raise")
+jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 
 @pytest.fixture(scope="session")

@@ -28,7 +28,7 @@ def _setup(name, trained=False):
 
 def _obs(key, lead):
     vis = (jax.random.uniform(key, (*lead, *GRID)) > 0.3).astype(jnp.float32)
-    occ = vis * (jax.random.uniform(jax.random.fold_in(key, 1), vis.shape) > 0.8)
+    occ = vis * (jax.random.uniform(jax.random.fold_in(key, 1), vis.shape) > 0.8).astype(vis.dtype)
     return jnp.stack([vis, occ], -1)
 
 
@@ -75,9 +75,9 @@ def test_dynamic_kernel_heads_are_scaled_by_one_fiftieth():
         np.sqrt(6 / (16 + 225)) / np.sqrt(3), rel=0.1)
     layout = _layout(0)
     shared = p["layout_net"]["heads"][0]["b"].reshape(25, 9)
-    varying = layout_context(p["layout_net"], layout, cfg)[0]["kernels"] - shared
+    varying = layout_context(p["layout_net"], layout, cfg)[0]["kernels"] - shared[None, None]
     unscaled = layout_context(p["layout_net"], layout, cfg.replace(dynamic_init_scale=1.0))
-    assert np.allclose(50 * varying, unscaled[0]["kernels"] - shared, atol=1e-5)
+    assert np.allclose(50 * varying, unscaled[0]["kernels"] - shared[None, None], atol=1e-5)
 
 
 def test_dynamic_kernels_start_from_a_shared_glorot_kernel():
@@ -88,7 +88,7 @@ def test_dynamic_kernels_start_from_a_shared_glorot_kernel():
     kernels = layout_context(p["layout_net"], _layout(0), cfg)[0]["kernels"]  # (H, W, 25, 9)
     shared = p["layout_net"]["heads"][0]["b"].reshape(25, 9)
     assert float(jnp.std(shared)) == pytest.approx(np.sqrt(6 / 50) / np.sqrt(3), rel=0.15)
-    varying = kernels - shared
+    varying = kernels - shared[None, None]
     assert 0 < float(jnp.std(varying)) < float(jnp.std(shared)) / 20
 
 

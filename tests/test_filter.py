@@ -15,7 +15,7 @@ GRID = (12, 12)
 def _obs(key, lead, t=None):
     shape = (*lead, *(() if t is None else (t,)), *GRID)
     vis = (jax.random.uniform(key, shape) > 0.3).astype(jnp.float32)
-    occ = vis * (jax.random.uniform(jax.random.fold_in(key, 1), shape) > 0.8)
+    occ = vis * (jax.random.uniform(jax.random.fold_in(key, 1), shape) > 0.8).astype(vis.dtype)
     return jnp.stack([vis, occ], -1)
 
 
@@ -60,7 +60,7 @@ def test_static_biases_are_per_pixel():
 def test_step_loop_equals_scanned_run(name):
     cfg, params = _setup(name)
     obs = _obs(jax.random.key(2), (2,), t=5)
-    ego = jax.random.normal(jax.random.key(3), (2, 5, 3)) * jnp.array([0.5, 0.5, 0.3])
+    ego = jax.random.normal(jax.random.key(3), (2, 5, 3)) * jnp.array([[[0.5, 0.5, 0.3]]])
     probs, final = dt.run(cfg, params, obs, ego)
     state = dt.init_state(cfg, (2,))
     for t in range(5):
@@ -172,7 +172,7 @@ def test_training_loss_and_gradients_equal_plain_convolutions(name, overrides):
                               params)
     obs = _obs(jax.random.key(10), (2,), t=6)
     batch = {"visibility": obs[..., 0], "occupancy": obs[..., 1], "shown": jnp.arange(6) < 3,
-             "ego": jax.random.normal(jax.random.key(11), (2, 6, 3)) * jnp.array([0.5, 0.5, 0.2])}
+             "ego": jax.random.normal(jax.random.key(11), (2, 6, 3)) * jnp.array([[[0.5, 0.5, 0.2]]])}
     if cfg.layout_channels:
         batch["layout"] = jax.random.uniform(jax.random.key(12), (2, *GRID, cfg.layout_channels))
     loss = lambda p: dt.sequence_loss(cfg, p, batch)[0]
@@ -197,7 +197,7 @@ def test_pytorch_reference_has_the_same_parameters_loss_and_gradients(name):
                           params)
     obs = _obs(jax.random.key(14), (2,), t=5)
     batch = {"visibility": obs[..., 0], "occupancy": obs[..., 1], "shown": jnp.arange(5) < 3,
-             "ego": jax.random.normal(jax.random.key(15), (2, 5, 3)) * jnp.array([0.5, 0.5, 0.2])}
+             "ego": jax.random.normal(jax.random.key(15), (2, 5, 3)) * jnp.array([[[0.5, 0.5, 0.2]]])}
     loss, grads = jax.value_and_grad(lambda p: dt.sequence_loss(cfg, p, batch)[0])(params)
     model = tr.from_dtrack(cfg, params)
     torch_loss = tr.sequence_loss(model, tr.to_torch_batch(batch))

@@ -61,9 +61,9 @@ def test_fit_reaches_the_scipy_optimum(kernel, seed):
 
 def test_vmapped_restarts_equal_sequential():
     x, y = make_data(N, 2)
-    y_n = jnp.asarray((y - y.mean()) / y.std())
     sub = np.arange(128)  # the shapes of fit()'s own screen: re-uses its compilation
     with jax.enable_x64(True):
+        y_n = jnp.asarray((y - y.mean()) / y.std())
         d2, d2_sub = self_sq_dists(jnp.asarray(x), BLOCKS), self_sq_dists(jnp.asarray(x[sub]), BLOCKS)
         U0 = jnp.asarray(restart_starts(np.zeros(5), 8, 0, 1.0))
         kw = dict(kernel="matern32", noise_floor=1e-6, steps=60, learning_rate=0.03)
