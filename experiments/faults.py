@@ -48,7 +48,7 @@ class Config:
 
 def run_suite(slow: bool, report: pathlib.Path) -> tuple[dict, int]:
     """Runs pytest on the suite with the ledger written to `report`; (ledger, pytest status)."""
-    cmd = [sys.executable, "-m", "pytest", *SUITE, "-q", "-p", "no:cacheprovider",
+    cmd = [sys.executable, "-m", "pytest", *SUITE, "-q", "-n", "0", "-p", "no:cacheprovider",
            f"--fault-report={report}", *(["--slow"] if slow else [])]
     status = subprocess.run(cmd, cwd=ROOT).returncode
     ledger = json.loads(report.read_text()) if report.exists() else {"counts": {}, "cases": [],
