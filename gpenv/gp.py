@@ -89,9 +89,9 @@ def lower_inverse_from_cholesky(L):
     """Lower triangle of K^-1 (zeros above) from the lower factor L of K, (N, N).
 
     Two triangular solves against the identity (`cho_solve(L, I)`), the dearest step of a
-    gradient evaluation. Plain XLA on purpose: a LAPACK ``potri`` host callback would do a third
-    of the flops but was slower here (its copies through the host) and, like every host
-    callback, keeps the fit out of JAX's persistent compilation cache.
+    gradient evaluation. Plain XLA on purpose: LAPACK ``potri`` would do a third of the flops,
+    but only as a host callback, and a program with a host callback is never written to JAX's
+    persistent compilation cache, so every fresh process would recompile the fit.
     """
     eye = jnp.eye(L.shape[-1], dtype=L.dtype)
     return jnp.tril(cho_solve((L, True), eye))
