@@ -40,8 +40,8 @@ def _check_k(k) -> int:
 def init_params(key: jax.Array, cfg: TrackerConfig, k: int) -> dict:
     """K fresh initialisations of `cfg`, member m from `fold_in(key, m)`: leaves `(k, ...)`."""
     k = _check_k(k)
-    dt._check_cfg(cfg)
-    dt._check_key(key)
+    dt.check_cfg(cfg)
+    dt.check_key(key)
     return _init_members(key, cfg, k)
 
 
@@ -79,7 +79,7 @@ def _check_params(cfg: TrackerConfig, params: dict) -> int:
         raise ValueError(f"params must be ensemble params with one leading member axis K on "
                          f"every leaf (ensemble.init_params(key, cfg, k)), got leading sizes "
                          f"{sorted(ks, key=str)}")
-    dt._check_params(cfg, member(params, 0))
+    dt.check_params(cfg, member(params, 0))
     return ks.pop()
 
 
@@ -131,22 +131,22 @@ def _step_members(cfg, params, state, obs, ego):
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
 def _run_jit(cfg, how, params, state, obs, ego):  # `how` static: each strategy compiles apart
-    return _over_members(lambda p, s: dt._run(cfg, p, s, obs, ego), params, state, how=how)
+    return _over_members(lambda p, s: dt.run_unchecked(cfg, p, s, obs, ego), params, state, how=how)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
 def _step_jit(cfg, how, params, state, obs, ego):
-    return _over_members(lambda p, s: dt._step(cfg, p, s, obs, ego), params, state, how=how)
+    return _over_members(lambda p, s: dt.step_unchecked(cfg, p, s, obs, ego), params, state, how=how)
 
 
 def _check_inputs(cfg, params, state, obs, ego, time_axis):
     k = _check_params(cfg, params)
-    dt._check_obs(cfg, obs, time_axis=time_axis)
+    dt.check_obs(cfg, obs, time_axis=time_axis)
     shape = tuple(np.shape(obs))
     lead = shape[:-4] if time_axis else shape[:-3]
-    dt._check_ego(cfg, ego, shape[:-3])
+    dt.check_ego(cfg, ego, shape[:-3])
     state = init_state(cfg, k, lead) if state is None else state
-    dt._check_state(cfg, state, (k, *lead))
+    dt.check_state(cfg, state, (k, *lead))
     ego = None if not cfg.ego_warp else jnp.asarray(ego, jnp.float32)
     return tuple(state), jnp.asarray(obs, jnp.float32), ego
 

@@ -50,13 +50,14 @@ State = tuple  # per layer (..., H, W, C_l)
 __all__ = ["NAMES", "CONTEXT_NAMES", "TrackerConfig", "build", "init_params", "init_state", "step",
            "step_logits", "run", "run_logits", "run_hidden", "predict", "blank_inputs",
            "batch_inputs", "sequence_loss", "count_params", "debug_checks", "set_debug_checks",
-           "trace_counts"]
+           "trace_counts", "step_unchecked", "run_unchecked", "check_cfg", "check_key",
+           "check_obs", "check_params", "check_ego", "check_state"]
 
 
 def init_params(key: jax.Array, cfg: TrackerConfig) -> dict:
     """Freshly initialised parameters of the tracker `cfg` (a pytree of float32 arrays)."""
-    _check_cfg(cfg)
-    _check_key(key)
+    check_cfg(cfg)
+    check_key(key)
     return _cell.init_cell(key, cfg)
 
 
@@ -66,7 +67,7 @@ def count_params(params: dict) -> int:
 
 def init_state(cfg: TrackerConfig, batch_shape: tuple[int, ...] = ()) -> State:
     """The empty belief: zero hidden maps, one `(*batch_shape, H, W, C_l)` array per layer."""
-    _check_cfg(cfg)
+    check_cfg(cfg)
     if not isinstance(batch_shape, (tuple, list)) or not all(
             isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= 0
             for n in batch_shape):
@@ -105,13 +106,13 @@ def _concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
-def _check_cfg(cfg) -> None:
+def check_cfg(cfg) -> None:
     if not isinstance(cfg, TrackerConfig):
         raise TypeError(f"cfg must be a TrackerConfig (from dtrack.filter.build(name, ...)), "
                         f"got {type(cfg).__name__}")
 
 
-def _check_key(key) -> None:
+def check_key(key) -> None:
     dtype = getattr(key, "dtype", None)
     typed = dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key)
     raw = dtype == np.uint32 and tuple(np.shape(key)) == (2,)
@@ -163,8 +164,8 @@ def _obs_values(x: np.ndarray, name: str) -> None:
                              f"only")
 
 
-def _check_obs(cfg: TrackerConfig, obs, name: str = "obs", time_axis: bool = False) -> None:
-    _check_cfg(cfg)
+def check_obs(cfg: TrackerConfig, obs, name: str = "obs", time_axis: bool = False) -> None:
+    check_cfg(cfg)
     obs_shape = tuple(np.shape(obs))
     want = (*cfg.grid_shape, cfg.input_channels)
     min_rank = 4 if time_axis else 3
@@ -183,7 +184,7 @@ def _param_shapes(cfg: TrackerConfig) -> dict[str, tuple[int, ...]]:
             for p, x in jax.tree_util.tree_flatten_with_path(ref)[0]}
 
 
-def _check_params(cfg: TrackerConfig, params) -> None:
+def check_params(cfg: TrackerConfig, params) -> None:
     """params: the tree and shapes `init_params(key, cfg)` gives, floating point."""
     want = _param_shapes(cfg)
     got = {jax.tree_util.keystr(p): x
@@ -227,7 +228,7 @@ def _ego_values(x: np.ndarray, name: str) -> None:
     _finite(x, name, "values (dx [m], dy [m], dtheta [rad])")
 
 
-def _check_ego(cfg: TrackerConfig, ego, lead: tuple[int, ...], name: str = "ego") -> None:
+def check_ego(cfg: TrackerConfig, ego, lead: tuple[int, ...], name: str = "ego") -> None:
     if ego is None:
         if cfg.ego_warp:
             raise ValueError(f"model {cfg.name!r} warps its state by the ego-motion: pass {name} "
@@ -264,7 +265,7 @@ def _layout(cfg: TrackerConfig, layout):
     return None if cfg.dynamic == "none" else jnp.asarray(layout, jnp.float32)
 
 
-def _check_state(cfg: TrackerConfig, state, lead: tuple[int, ...]) -> None:
+def check_state(cfg: TrackerConfig, state, lead: tuple[int, ...]) -> None:
     want = tuple(lead + (*cfg.grid_shape, c) for c in cfg.hidden_features)
     if not isinstance(state, (tuple, list)):
         raise TypeError(f"state must be a tuple of per-layer arrays of shapes {want} (from "
@@ -301,15 +302,19 @@ def _update(cfg: TrackerConfig, params: dict, state: State, obs: jax.Array,
     return state, _cell.decode(params, state, cfg)
 
 
-def _step(cfg: TrackerConfig, params: dict, state: State, obs: jax.Array,
-          ego: jax.Array | None, layout: jax.Array | None = None) -> tuple[State, jax.Array]:
+def step_unchecked(cfg: TrackerConfig, params: dict, state: State, obs: jax.Array,
+                   ego: jax.Array | None, layout: jax.Array | None = None
+                   ) -> tuple[State, jax.Array]:
+    """`step_logits` without its input checks or jit: the traced update, for composing into a
+    larger jitted program (`dtrack.ensemble` maps it over members) after checking the inputs
+    with the `check_*` functions."""
     return _update(cfg, params, state, obs, ego, _cell.context(params, layout, cfg))
 
 
-def _run(cfg: TrackerConfig, params: dict, state: State, obs: jax.Array,
-         ego: jax.Array | None, unroll: bool | int = 1,
-         layout: jax.Array | None = None, hidden: bool = False):
-    """obs (..., T, H, W, C) -> `(logits (..., T, H, W), final_state)`; with `hidden` also the
+def run_unchecked(cfg: TrackerConfig, params: dict, state: State, obs: jax.Array,
+                  ego: jax.Array | None, unroll: bool | int = 1,
+                  layout: jax.Array | None = None, hidden: bool = False):
+    """`run_logits` without its input checks or jit. obs (..., T, H, W, C) -> `(logits (..., T, H, W), final_state)`; with `hidden` also the
     state h_t of every step, all layers stacked along channels: `(logits, hidden (..., T, H, W,
     sum C_l), final_state)`. The time loop is a lax.scan (`unroll` only exists for the
     scan-versus-unrolled benchmark). The layout context is computed once, before the scan."""
@@ -326,8 +331,8 @@ def _run(cfg: TrackerConfig, params: dict, state: State, obs: jax.Array,
     return (*(jnp.moveaxis(y, 0, t_axis) for y in ys), state)
 
 
-_step_jit = CountingJit(_step, static_argnums=0)
-_run_jit = CountingJit(_run, static_argnums=(0, 5, 7))
+_step_jit = CountingJit(step_unchecked, static_argnums=0)
+_run_jit = CountingJit(run_unchecked, static_argnums=(0, 5, 7))
 
 
 def trace_counts() -> dict[str, int]:
@@ -340,12 +345,12 @@ def trace_counts() -> dict[str, int]:
 # ----------------------------------------------------------------------------- public API
 def step_logits(cfg: TrackerConfig, params: dict, state: State, obs, ego=None, layout=None):
     """Like `step` but returns occupancy logits."""
-    _check_obs(cfg, obs)
+    check_obs(cfg, obs)
     lead = tuple(np.shape(obs))[:-3]
-    _check_state(cfg, state, lead)
-    _check_ego(cfg, ego, lead)
+    check_state(cfg, state, lead)
+    check_ego(cfg, ego, lead)
     _check_layout(cfg, layout, lead)
-    _check_params(cfg, params)
+    check_params(cfg, params)
     ego = None if not cfg.ego_warp else jnp.asarray(ego, jnp.float32)
     out = _step_jit(cfg, params, tuple(state), jnp.asarray(obs, jnp.float32), ego,
                     _layout(cfg, layout))
@@ -369,14 +374,14 @@ def step(cfg: TrackerConfig, params: dict, state: State, obs, ego=None, layout=N
 
 
 def _sequence_args(cfg: TrackerConfig, obs, ego, state, layout) -> tuple:
-    """Checks the inputs of a whole-sequence call; returns them ready for `_run`."""
-    _check_obs(cfg, obs, time_axis=True)
+    """Checks the inputs of a whole-sequence call; returns them ready for `run_unchecked`."""
+    check_obs(cfg, obs, time_axis=True)
     shape = tuple(np.shape(obs))
     lead = shape[:-4]
-    _check_ego(cfg, ego, shape[:-3])
+    check_ego(cfg, ego, shape[:-3])
     if state is None:
         state = init_state(cfg, lead)
-    _check_state(cfg, state, lead)
+    check_state(cfg, state, lead)
     _check_layout(cfg, layout, lead)
     ego = None if not cfg.ego_warp else jnp.asarray(ego, jnp.float32)
     return tuple(state), jnp.asarray(obs, jnp.float32), ego, _layout(cfg, layout)
@@ -387,7 +392,7 @@ def run_logits(cfg: TrackerConfig, params: dict, obs, ego=None, state: State | N
     """Filter a whole sequence: obs `(..., T, H, W, 2)`, ego `(..., T, 3)`, layout
     `(..., H, W, C_layout)` -> `(logits (..., T, H, W), final_state)`."""
     state, obs, ego, layout = _sequence_args(cfg, obs, ego, state, layout)
-    _check_params(cfg, params)
+    check_params(cfg, params)
     out = _run_jit(cfg, params, state, obs, ego, 1, layout)
     _check_outputs("run", out)
     return out
@@ -408,7 +413,7 @@ def run_hidden(cfg: TrackerConfig, params: dict, obs, ego=None, state: State | N
     `hidden[..., t, :, :, :]` is the updated state h_t (all layers concatenated in layer order,
     48 maps for 3 x 16) from which `logits[..., t, :, :]` is decoded."""
     state, obs, ego, layout = _sequence_args(cfg, obs, ego, state, layout)
-    _check_params(cfg, params)
+    check_params(cfg, params)
     out = _run_jit(cfg, params, state, obs, ego, 1, layout, True)
     _check_outputs("run_hidden", out)
     return out
@@ -421,11 +426,11 @@ def predict(cfg: TrackerConfig, params: dict, state: State, n_steps: int, ego=No
     ego: `(..., n_steps, 3)` expected motion of the sensor for each future step (e.g. from the
       planner); required for `ego_warp` models. Returns probabilities `(..., n_steps, H, W)`.
     """
-    _check_cfg(cfg)
+    check_cfg(cfg)
     if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
         raise ValueError(f"n_steps must be >= 1 (an integer), got {n_steps!r}")
     lead = tuple(np.shape(state[0]))[:-3] if isinstance(state, (tuple, list)) and state else ()
-    _check_state(cfg, state, lead)
+    check_state(cfg, state, lead)
     obs = jnp.zeros((*lead, int(n_steps), *cfg.grid_shape, cfg.input_channels), jnp.float32)
     probs, _ = run(cfg, params, obs, ego, state, layout)
     return probs
@@ -468,5 +473,5 @@ def sequence_loss(cfg: TrackerConfig, params: dict, batch: dict,
     obs = batch_inputs(batch)
     state = init_state(cfg, vis.shape[:-3])
     ego = batch.get("ego") if cfg.ego_warp else None
-    logits, _ = _run(cfg, params, state, obs, ego, unroll, batch.get("layout"))
+    logits, _ = run_unchecked(cfg, params, state, obs, ego, unroll, batch.get("layout"))
     return masked_bce(logits, occ, vis), {"logits": logits}
