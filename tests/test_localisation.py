@@ -2,11 +2,12 @@
 
 import dataclasses
 import json
+import pathlib
 
 import numpy as np
 import pytest
 
-from experiments import localisation
+from experiments import localisation, reproduce
 from gpenv import costmap, envelope, features
 
 
@@ -106,8 +107,11 @@ def test_smoke_run_writes_metrics(tmp_path):
     f1 = saved["tables"]["f1"]
     assert set(f1) == {"scenario_I", "scenario_II", "scenario_III"}
     assert set(f1["scenario_I"]) == {"bow", "dap", "no_appearance"} and set(f1["scenario_II"]) == {"bow", "no_appearance"}
-    assert all(0.0 <= v <= 1.0 for row in f1.values() for v in row.values())
     assert saved["tables"]["vocabulary"]["route_C"]["n_words"] == cfg.n_words
+    # Every value against the committed smoke reference, within experiments.reproduce's tolerances.
+    reference = json.loads((pathlib.Path(__file__).parent / "smoke_reference"
+                            / "localisation.json").read_text())
+    assert reproduce.compare(reference, saved) == []
 
 
 def test_sqrt_target_round_trips_and_keeps_the_threshold():

@@ -2,11 +2,12 @@
 figures of chapter 6."""
 import dataclasses
 import json
+import pathlib
 
 import numpy as np
 import pytest
 
-from experiments import results, road_layout
+from experiments import reproduce, results, road_layout
 
 
 def test_road_layout_smoke_writes_spec_results(tmp_path):
@@ -20,9 +21,11 @@ def test_road_layout_smoke_writes_spec_results(tmp_path):
     names = {f"roadlayouts_{s}/{m}" for s in ("test", "train") for m in cfg.models}
     assert set(record["curves"]) == names
     shown = [t % (cfg.shown + cfg.blanked) < cfg.shown for t in range(cfg.seq_len)]
+    reference = json.loads((pathlib.Path(__file__).parent / "smoke_reference"
+                            / "road_layout.json").read_text())
+    assert reproduce.compare(reference, record) == []  # every value, within reproduce's tolerances
     for name, c in record["curves"].items():
         assert c["blanked"] == [not s for s in shown]
-        assert all(0.0 <= v <= 1.0 for v in c["f1_mean"])
         split, model = name.split("/")
         mean_blanked = np.mean([v for v, b in zip(c["f1_mean"], c["blanked"]) if b])
         assert record["tables"]["blanked_mean_f1"][split][model] == pytest.approx(mean_blanked,

@@ -2,6 +2,7 @@
 results format (docs/results_format.md), curve lengths and blanked flags, baselines, and CLI validation."""
 import dataclasses
 import json
+import pathlib
 import re
 
 import numpy as np
@@ -9,6 +10,7 @@ import pytest
 
 from dtrack import filter as dt
 from experiments import results
+from experiments import reproduce
 from experiments import static_intersection as si_exp
 
 
@@ -35,8 +37,9 @@ def test_smoke_writes_spec_results(smoke):
     for c in record["curves"].values():
         assert len(c["f1_mean"]) == len(c["f1_std"]) == len(c["blanked"]) == cfg.seq_len
         assert c["blanked"] == blanked
-        assert all(v is not None and 0.0 <= v <= 1.0 for v in c["f1_mean"])
-        assert all(v is not None and np.isfinite(v) for v in c["f1_std"])
+    reference = json.loads((pathlib.Path(__file__).parent / "smoke_reference"
+                            / "static_intersection.json").read_text())
+    assert reproduce.compare(reference, record) == []  # every value, within reproduce's tolerances
     tables = record["tables"]
     for name, c in record["curves"].items():
         model = name.split("/")[1]
