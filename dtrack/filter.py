@@ -314,7 +314,9 @@ def step_unchecked(cfg: TrackerConfig, params: dict, state: State, obs: jax.Arra
 def run_unchecked(cfg: TrackerConfig, params: dict, state: State, obs: jax.Array,
                   ego: jax.Array | None, unroll: bool | int = 1,
                   layout: jax.Array | None = None, hidden: bool = False):
-    """`run_logits` without its input checks or jit. obs (..., T, H, W, C) -> `(logits (..., T, H, W), final_state)`; with `hidden` also the
+    """`run_logits` without its input checks or jit.
+
+    obs (..., T, H, W, C) -> `(logits (..., T, H, W), final_state)`; with `hidden` also the
     state h_t of every step, all layers stacked along channels: `(logits, hidden (..., T, H, W,
     sum C_l), final_state)`. The time loop is a lax.scan (`unroll` only exists for the
     scan-versus-unrolled benchmark). The layout context is computed once, before the scan."""

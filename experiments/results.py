@@ -18,6 +18,8 @@ from typing import Any, Mapping, TypeVar
 import numpy as np
 import tyro
 
+from sims.cache import cache_root
+
 T = TypeVar("T")
 
 
@@ -110,12 +112,6 @@ NO_COMPILE_CACHE = "--no-compile-cache"
 CACHE_HELP = ("\n\nCompiled XLA programs are kept in JAX's persistent compilation cache "
               "(PREDICTIVE_SENSING_CACHE/jax, default ~/.cache/predictive-sensing/jax), so a second "
               f"process skips compilation; {NO_COMPILE_CACHE} (before or after the preset) turns it off.")
-
-
-def cache_root() -> pathlib.Path:
-    """The project's cache folder: PREDICTIVE_SENSING_CACHE, else ~/.cache/predictive-sensing."""
-    return pathlib.Path(os.environ.get("PREDICTIVE_SENSING_CACHE",
-                                       pathlib.Path.home() / ".cache" / "predictive-sensing"))
 
 
 def enable_compilation_cache(folder: str | os.PathLike | None = None) -> pathlib.Path:

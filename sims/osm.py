@@ -33,7 +33,6 @@ import dataclasses
 import functools
 import hashlib
 import json
-import os
 import pathlib
 from typing import NamedTuple
 
@@ -43,6 +42,7 @@ import numpy as np
 from flax import struct
 
 from sims import geometry, lane_graph
+from sims.cache import cache_root
 from sims.geometry import GridConfig
 from sims.keys import split_keys
 from sims.lidar import LidarConfig
@@ -262,16 +262,14 @@ def _render(cfg: OsmConfig, local_pts: list[np.ndarray], two_way_centres: list[n
 @functools.lru_cache(maxsize=2)
 def build(cfg: OsmConfig = OsmConfig()) -> OsmData:
     """The precomputed map (from the disk cache when there)."""
-    cache = pathlib.Path(os.environ.get("PREDICTIVE_SENSING_CACHE",
-                                        pathlib.Path.home() / ".cache" / "predictive-sensing"))
-    path = cache / f"osm_helsinki_v{VERSION}_{cfg.cache_key}.npz"
+    path = cache_root() / f"osm_helsinki_v{VERSION}_{cfg.cache_key}.npz"
     if path.exists():
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files if k != "stats"}
             stats = json.loads(str(z["stats"]))
         return OsmData(**arrays, stats=stats)
     data = _precompute(cfg)
-    cache.mkdir(parents=True, exist_ok=True)
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
     np.savez_compressed(tmp, **{k: v for k, v in data._asdict().items() if k != "stats"},
                         stats=json.dumps(data.stats))

@@ -37,6 +37,7 @@ import numpy as np
 from dtrack.recording import Recording
 from dtrack.scan import ScanConfig
 from sims import lidar, osm_xml
+from sims.cache import cache_root
 
 VERSION = 1
 CLASS_NAMES = ("building", "vehicle", "cyclist", "pedestrian", "furniture")
@@ -97,11 +98,6 @@ class DriveConfig:
                            "sumo": sumo_version(), "netconvert": NETCONVERT_OPTIONS},
                           sort_keys=True).encode()
         return hashlib.sha1(blob).hexdigest()[:12]
-
-
-def cache_root() -> pathlib.Path:
-    return pathlib.Path(os.environ.get("PREDICTIVE_SENSING_CACHE",
-                                       pathlib.Path.home() / ".cache" / "predictive-sensing"))
 
 
 def sumo_home() -> pathlib.Path:
