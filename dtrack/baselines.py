@@ -75,7 +75,7 @@ from dtrack import se2
 from dtrack.warp import sample_coords
 
 __all__ = ["TrackerParams", "TrackEstimate", "last_observed", "last_observed_warped", "track",
-           "param_grid", "tune"]
+           "param_grid", "tuning_grid", "tune"]
 
 _EIGHT = np.ones((3, 3), bool)  # 8-connectivity, also the dilation element
 
@@ -468,6 +468,18 @@ def param_grid(base: TrackerParams = TrackerParams(), **values: Sequence) -> lis
     names = list(values)
     return [dataclasses.replace(base, **dict(zip(names, combo)))
             for combo in itertools.product(*(values[n] for n in names))]
+
+
+def tuning_grid(cell_size: float) -> list[TrackerParams]:
+    """The 8 candidates the experiments tune the tracker over on a grid of `cell_size` metres:
+    gate 4 or 8 cells, cluster radius 0 or 1, deletion after 3 or 6 misses. Lengths (gate,
+    process noise) are set for 0.2 m cells and scale with 0.2 / cell_size, so that they stay the
+    same in metres."""
+    if not cell_size > 0:
+        raise ValueError(f"cell_size must be > 0 metres, got {cell_size}")
+    scale = 0.2 / cell_size
+    return param_grid(TrackerParams(process_noise=5.0 * scale), gate=[4.0 * scale, 8.0 * scale],
+                      cluster_radius=[0, 1], delete_misses=[3, 6])
 
 
 def tune(obs, targets, masks, candidates: Sequence[TrackerParams], *, frames=None,

@@ -313,13 +313,19 @@ def step_unchecked(cfg: TrackerConfig, params: dict, state: State, obs: jax.Arra
 
 def run_unchecked(cfg: TrackerConfig, params: dict, state: State, obs: jax.Array,
                   ego: jax.Array | None, unroll: bool | int = 1,
-                  layout: jax.Array | None = None, hidden: bool = False):
+                  layout: jax.Array | None = None, hidden: bool = False, remat: bool = False):
     """`run_logits` without its input checks or jit.
 
     obs (..., T, H, W, C) -> `(logits (..., T, H, W), final_state)`; with `hidden` also the
     state h_t of every step, all layers stacked along channels: `(logits, hidden (..., T, H, W,
     sum C_l), final_state)`. The time loop is a lax.scan (`unroll` only exists for the
-    scan-versus-unrolled benchmark). The layout context is computed once, before the scan."""
+    scan-versus-unrolled benchmark). The layout context is computed once, before the scan.
+
+    remat: rematerialise every step in the backward pass (`jax.checkpoint` of the scan body):
+    a gradient then keeps only the T carried states instead of every step's activations and
+    recomputes one step's forward pass per backward step (long sequences at high resolution;
+    `experiments.benchmark_tracking` table `paper_memory` measures both costs). Values equal
+    those without it to float rounding."""
     t_axis = obs.ndim - 4
     xs = (jnp.moveaxis(obs, t_axis, 0),
           None if ego is None else jnp.moveaxis(ego, ego.ndim - 2, 0))
@@ -329,7 +335,7 @@ def run_unchecked(cfg: TrackerConfig, params: dict, state: State, obs: jax.Array
         carry, logits = _update(cfg, params, carry, x[0], x[1], ctx)
         return carry, ((logits, jnp.concatenate(carry, -1)) if hidden else (logits,))
 
-    state, ys = lax.scan(body, state, xs, unroll=unroll)
+    state, ys = lax.scan(jax.checkpoint(body) if remat else body, state, xs, unroll=unroll)
     return (*(jnp.moveaxis(y, 0, t_axis) for y in ys), state)
 
 
@@ -456,7 +462,7 @@ def batch_inputs(batch: dict) -> jax.Array:
 
 
 def sequence_loss(cfg: TrackerConfig, params: dict, batch: dict,
-                  unroll: bool | int = 1) -> tuple[jax.Array, dict]:
+                  unroll: bool | int = 1, remat: bool = False) -> tuple[jax.Array, dict]:
     """Self-supervised tracking loss (thesis 2.2.5): the filter sees the observations where
     `batch['shown']` is True and all-zero inputs elsewhere; the loss at *every* step is the binary
     cross-entropy against the observed occupancy, counted only on cells visible in that
@@ -466,6 +472,7 @@ def sequence_loss(cfg: TrackerConfig, params: dict, batch: dict,
       `layout` `(B, H, W, C_layout)` for the layout-conditioned models. Optional `keep`
       `(T, H, W)`: where True, the input stays visible at blanked steps (the OSM schedule keeps a
       5-cell border).
+    remat: rematerialise every filter step in the backward pass (see `run_unchecked`).
     Returns the mean loss and `{'logits': (B, T, H, W)}`. Not input-checked: it is jitted inside
     the training loop; `experiments` build the batches.
     """
@@ -475,5 +482,6 @@ def sequence_loss(cfg: TrackerConfig, params: dict, batch: dict,
     obs = batch_inputs(batch)
     state = init_state(cfg, vis.shape[:-3])
     ego = batch.get("ego") if cfg.ego_warp else None
-    logits, _ = run_unchecked(cfg, params, state, obs, ego, unroll, batch.get("layout"))
+    logits, _ = run_unchecked(cfg, params, state, obs, ego, unroll, batch.get("layout"),
+                              remat=remat)
     return masked_bce(logits, occ, vis), {"logits": logits}

@@ -44,7 +44,7 @@ from dtrack import metrics as _metrics
 from dtrack.configs import TrackerConfig
 from dtrack.conv import add_bias, conv2d_reference
 from dtrack.losses import masked_bce
-from dtrack.train import FitResult, TrainConfig, fit
+from dtrack.train import FitResult, TrainConfig, fit, padded_chunks, sequence_batch
 
 BACKGROUND, PEDESTRIAN, CYCLIST, VEHICLE = 0, 1, 2, 3
 CLASS_NAMES = ("background", "pedestrian", "cyclist", "vehicle")
@@ -199,6 +199,33 @@ def tracker_outputs(cfg: TrackerConfig, tracker: dict, batch: dict) -> tuple[jax
     ego = batch.get("ego") if cfg.ego_warp else None
     logits, hidden, _ = dt.run_hidden(cfg, tracker, obs, ego, state, batch.get("layout"))
     return logits, hidden
+
+
+def class_labels(classes, occupancy) -> tuple[np.ndarray, np.ndarray]:
+    """Multi-class labels of the observed returns from per-cell classes coded 0 = no labelled
+    object, k = class k - 1 (the junction simulator's and a hand-labelled log's coding):
+    `(labels (..., H, W) int32, labelled (..., H, W) uint8)`, labelled = occupied and classed.
+    A return with no labelled object behind it (a boundary cell) is left out."""
+    classes = np.asarray(classes).astype(np.int32)
+    labelled = (np.asarray(occupancy) > 0) & (classes > 0)
+    return np.where(labelled, classes - 1, 0), labelled.astype(np.uint8)
+
+
+_tracker_outputs_jit = jax.jit(tracker_outputs, static_argnums=0)
+
+
+def frozen_outputs(cfg: TrackerConfig, tracker: dict, data: dict, shown: np.ndarray,
+                   chunk: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """A frozen tracker's occupancy logits `(N, T, H, W)` float32 and hidden states
+    `(N, T, H, W, C)` float16 over a dataset (`dtrack.train.sequence_batch`'s fields) on the
+    schedule `shown`, computed once so that every head step reads them instead of running the
+    tracker. float16 halves the host memory; the heads compute in float32."""
+    logits, hidden = [], []
+    for idx, real in padded_chunks(len(data["ego"]), chunk):
+        occ, h = _tracker_outputs_jit(cfg, tracker, sequence_batch(data, idx, shown))
+        logits.append(np.asarray(occ)[:real])
+        hidden.append(np.asarray(h, np.float16)[:real])
+    return np.concatenate(logits), np.concatenate(hidden)
 
 
 def _forward(cfg, head, params, batch):

@@ -269,6 +269,30 @@ def batch_indices(seed: int, step: int, n_train: int, batch_size: int) -> np.nda
     return _epoch_permutation(seed, epoch, n_train)[j * batch_size:(j + 1) * batch_size].copy()
 
 
+def padded_chunks(n: int, chunk: int):
+    """Index arrays `(chunk,)` covering 0..n-1 in order, the last one padded by repeating its
+    last index so that every call has one shape (one compilation), with how many are real."""
+    for start in range(0, n, chunk):
+        idx = np.arange(start, min(start + chunk, n))
+        yield np.concatenate([idx, np.full(chunk - len(idx), idx[-1])]), len(idx)
+
+
+def sequence_batch(data: Mapping[str, np.ndarray], idx: np.ndarray, shown: np.ndarray,
+                   keep: np.ndarray | None = None) -> dict:
+    """The float32 batch of `dtrack.filter.sequence_loss` made of rows `idx` of a dataset of
+    `visibility`, `occupancy` `(N, T, H, W)` and `ego` `(N, T, 3)` (and `layout` `(N, H, W, C)`
+    where it has one), on the schedule `shown` `(T,)`; `keep` `(T, H, W)` bool: cells that stay
+    visible while blanked."""
+    batch = {"visibility": data["visibility"][idx].astype(np.float32),
+             "occupancy": data["occupancy"][idx].astype(np.float32),
+             "ego": data["ego"][idx].astype(np.float32), "shown": shown}
+    if "layout" in data:
+        batch["layout"] = data["layout"][idx].astype(np.float32)
+    if keep is not None:
+        batch["keep"] = keep
+    return batch
+
+
 def _scalar_names(metrics_shape: dict) -> tuple[str, ...]:
     return tuple(sorted(k for k, v in metrics_shape.items() if getattr(v, "shape", None) == ()))
 

@@ -60,6 +60,9 @@ EXPERIMENT = "benchmark_tracking"
 
 # size: (GRU maps per layer, kernel) of GRU3_VO in experiments.moving_sensor's preset of that name
 SIZES = {"smoke": (4, 3), "quick": (8, 5), "paper": (16, 7)}
+# The largest model each experiment trains at its paper preset.
+PAPER_MODELS = {"moving_sensor": "GRU3_VO", "static_intersection": "GRU3DilConvBias_48",
+                "drive": "GRU3DilConv_48_VO", "recorded": "GRU3_VO"}
 
 
 @dataclass(frozen=True)
@@ -92,10 +95,17 @@ class Config:
     """Also time torch.compile (minutes of compilation per row on a loaded core)."""
     core: int = -1
     """CPU core the one-thread subprocesses are pinned to; -1: the last one this process may use."""
+    paper_rows: tuple[str, ...] = ("moving_sensor", "static_intersection", "drive", "recorded")
+    """Experiments whose paper-preset training step is built at full shape for table
+    `paper_memory` (two steps each in a subprocess, without and with rematerialisation)."""
     out: str = "results"
     """Root folder of the results."""
 
     def __post_init__(self):
+        bad = set(self.paper_rows) - set(PAPER_MODELS)
+        if bad:
+            raise ValueError(f"--paper-rows must name experiments in {sorted(PAPER_MODELS)}, "
+                             f"got {sorted(bad)}")
         for name in ("sizes", "scan_lax_sizes"):
             bad = set(getattr(self, name)) - set(SIZES)
             if bad:
@@ -108,7 +118,7 @@ PRESETS = {
                                              seq_len=4, repeats=1, head_grid=8,
                                              head_features=8, head_batch=1,
                                              pytorch_rows=("smoke_12_b1",), pytorch_repeats=2,
-                                             torch_compile=False)),
+                                             torch_compile=False, paper_rows=())),
     "quick": ("Default: both model sizes at batch 4.", Config()),
 }
 
@@ -456,6 +466,92 @@ def _floor_row(tcfg, batch: int, seq_len: int, times: dict, rates: dict) -> dict
     return row
 
 
+# ----------------------------------------------------------------------------- paper presets
+
+
+def paper_shape(experiment: str) -> tuple[dt.TrackerConfig, int, int]:
+    """`(tracker, batch size, frames)` of the training step of `PAPER_MODELS[experiment]` at
+    that experiment's paper preset, read from its preset (the benchmark's subject)."""
+    import importlib
+
+    mod = importlib.import_module(f"experiments.{experiment}")
+    cfg, name = mod.PRESETS["paper"][1], PAPER_MODELS[experiment]
+    extra = (2,) if experiment == "moving_sensor" else ()  # its Dataset 2
+    tcfg = mod.tracker_config(cfg, name, *extra)
+    return tcfg, int(cfg.batch_size), int(cfg.seq_len)
+
+
+def memory_worker() -> None:
+    """Entry of `_paper_memory_row`'s subprocess: two Adam steps of one paper preset's training
+    step; prints XLA's memory analysis, the step times and the peak RSS as JSON."""
+    import resource
+
+    spec = json.loads(sys.argv[1])
+    tcfg, b, t = paper_shape(spec["experiment"])
+    batch = jax.tree.map(jnp.asarray, synthetic_batch(tcfg, b, t))
+    params = dt.init_params(jax.random.key(0), tcfg)
+    tx = optax.adam(1e-3)
+    remat = bool(spec["remat"])
+
+    def train_step(p, o, bt):
+        value, grads = jax.value_and_grad(lambda q: dt.sequence_loss(tcfg, q, bt,
+                                                                     remat=remat)[0])(p)
+        with jax.numpy_dtype_promotion("standard"):
+            updates, o = tx.update(grads, o, p)
+            return optax.apply_updates(p, updates), o, value
+
+    opt = tx.init(params)
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    t0 = time.perf_counter()
+    compiled = jax.jit(train_step).lower(params, opt, batch).compile()
+    t1 = time.perf_counter()
+    mem = compiled.memory_analysis()
+    losses, times = [], []
+    for _ in range(2):
+        s0 = time.perf_counter()
+        params, opt, value = compiled(params, opt, batch)
+        losses.append(float(value))
+        times.append(time.perf_counter() - s0)
+    mb = lambda n: float(n) / 2 ** 20
+    print("@@" + json.dumps({
+        "params": dt.count_params(params), "batch_size": b, "seq_len": t,
+        "grid": list(tcfg.grid_shape), "hidden_maps": sum(tcfg.hidden_features),
+        "xla_temp_mb": mb(mem.temp_size_in_bytes), "xla_argument_mb": mb(mem.argument_size_in_bytes),
+        "xla_output_mb": mb(mem.output_size_in_bytes),
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "rss_before_compile_mb": rss0, "compile_s": t1 - t0, "step_s": times[1],
+        "losses": losses}), flush=True)
+
+
+def paper_memory_row(experiment: str, remat: bool, timeout: float = 1800) -> dict:
+    """`memory_worker` in a fresh process (its own peak RSS) for one experiment."""
+    code = "import experiments.benchmark_tracking as b; b.memory_worker()"
+    spec = json.dumps({"experiment": experiment, "remat": remat})
+    out = subprocess.run([sys.executable, "-c", code, spec], capture_output=True, text=True,
+                         timeout=timeout)
+    lines = [line for line in out.stdout.splitlines() if line.startswith("@@")]
+    if out.returncode or not lines:
+        raise RuntimeError(f"paper memory worker for {experiment} (remat={remat}) exited with "
+                           f"{out.returncode}:\n{out.stderr[-2000:]}")
+    return json.loads(lines[-1][2:])
+
+
+def _paper_memory(cfg: Config) -> dict:
+    rows = {}
+    for experiment in cfg.paper_rows:
+        plain, remat = paper_memory_row(experiment, False), paper_memory_row(experiment, True)
+        row = {k: v for k, v in plain.items() if k != "losses"}
+        row.update({f"remat_{k}": remat[k] for k in ("xla_temp_mb", "peak_rss_mb", "step_s",
+                                                     "compile_s")})
+        row["model"] = PAPER_MODELS[experiment]
+        row["remat_temp_ratio"] = remat["xla_temp_mb"] / plain["xla_temp_mb"]
+        row["remat_time_ratio"] = remat["step_s"] / plain["step_s"]
+        rows[f"{experiment}_paper"] = row
+        print("paper_memory", experiment, {k: (round(v, 3) if isinstance(v, float) else v)
+                                          for k, v in row.items()}, flush=True)
+    return rows
+
+
 def _vs_pytorch(cfg: Config) -> tuple[dict, dict]:
     with_torch = importlib.util.find_spec("torch") is not None
     if not with_torch:
@@ -497,6 +593,8 @@ def main(cfg: Config) -> dict:
           flush=True)
     tables["simulator"] = {"sequences_per_s": _simulator_rate(cfg)}
     print("simulator", tables["simulator"], flush=True)
+    if cfg.paper_rows:
+        tables["paper_memory"] = _paper_memory(cfg)
     tables["vs_pytorch"], tables["flop_floor"] = _vs_pytorch(cfg)
     print("flop_floor", {r: round(float(v["fraction"]), 3)
                          for r, v in tables["flop_floor"].items()})

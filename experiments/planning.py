@@ -35,8 +35,10 @@ import numpy as np
 from dtrack import calibration, ensemble
 from dtrack import filter as dt
 from dtrack.configs import with_features
+from dtrack.train import padded_chunks, sequence_batch
 import gpenv
-from experiments import localisation, results, tracking
+from experiments import results, tracking
+from experiments import envelope_study as study
 from gpenv import costmap, features
 from gpenv import envelope as route_envelope
 from planner import astar, closedloop, envelope, predictors
@@ -99,7 +101,8 @@ class Config(tracking.TrainingFields):
     envelope: bool = True
     """Run the envelope study (renders the park: minutes at the quick resolution, cached)."""
     envelope_preset: str = "quick"
-    """Preset of experiments.localisation whose rendering, vocabulary and GP settings it uses."""
+    """Preset of `experiments.envelope_study.SETTINGS` (experiments.localisation's presets) whose
+    rendering, vocabulary and GP settings it uses."""
     envelope_offsets: tuple[float, ...] | None = None
     """Repeat offsets [m] the envelope GP is trained on (None: the localisation preset's)."""
     envelope_gap: float = 30.0
@@ -115,8 +118,9 @@ class Config(tracking.TrainingFields):
         if not 1 <= self.shown < self.seq_len:
             raise ValueError(f"--shown must be in [1, seq_len - 1] = [1, {self.seq_len - 1}], "
                              f"got {self.shown}")
-        if self.envelope_preset not in localisation.PRESETS:
-            raise ValueError(f"--envelope-preset must be one of {sorted(localisation.PRESETS)}, "
+        if self.envelope_preset not in study.SETTINGS:
+            raise ValueError(f"--envelope-preset must be one of "
+                             f"{sorted(study.SETTINGS)}, "
                              f"got {self.envelope_preset!r}")
         if not 2 < 2 * self.route_half < self.grid_size - 2:
             raise ValueError(f"--route-half must keep the goal inside the grid: 1 < route_half "
@@ -187,7 +191,7 @@ def train_ensemble(cfg: Config, data: dict):
     """The K-member GRU3_VO ensemble, trained together (or restored from its checkpoints)."""
     tcfg, shown = cfg.tracker, cfg.shown_mask
     params = ensemble.init_params(jax.random.key(cfg.init_seed), tcfg, cfg.members)
-    make = lambda split, idx: tracking.batch_of(data[split], idx, shown)
+    make = lambda split, idx: sequence_batch(data[split], idx, shown)
     ckpt = (pathlib.Path(cfg.ckpt_root) / EXPERIMENT / cfg.preset / f"ensemble_K{cfg.members}")
     finger = {**tracking.fingerprint(tcfg, data["train"], data["val"], shown,
                                      data_seed=cfg.data_seed), "members": cfg.members}
@@ -200,8 +204,8 @@ def member_logits(tcfg: dt.TrackerConfig, params: dict, data: dict, shown: np.nd
                   batch_size: int = 8) -> np.ndarray:
     """Occupancy logits `(K, N, T, H, W)` of every member on every sequence of `data`."""
     n, out = len(data["ego"]), []
-    for idx, real in tracking.padded_chunks(n, min(batch_size, n)):
-        logits = _logits(tcfg, params, tracking.batch_of(data, idx, shown))
+    for idx, real in padded_chunks(n, min(batch_size, n)):
+        logits = _logits(tcfg, params, sequence_batch(data, idx, shown))
         out.append(np.asarray(logits)[:, :real])
     return np.concatenate(out, 1)
 
@@ -306,7 +310,7 @@ def envelope_study(cfg: Config) -> tuple[dict, dict]:
     and where the ORB/PnP localiser, on views rendered along it under a new appearance, actually
     fails (fewer than 25 inliers against the nearest keyframe). Returns the table rows and what
     the figure draws."""
-    lcfg = localisation.PRESETS[cfg.envelope_preset][1]
+    lcfg = study.SETTINGS[cfg.envelope_preset]
     col = lcfg.collect if cfg.envelope_offsets is None else dataclasses.replace(
         lcfg.collect, offsets=tuple(cfg.envelope_offsets))
     cache = None if lcfg.cache_dir is None else pathlib.Path(lcfg.cache_dir).expanduser()
@@ -316,7 +320,7 @@ def envelope_study(cfg: Config) -> tuple[dict, dict]:
                                       seed=lcfg.seed)
     taught, repeats = collect_route("A", col, cache_dir=cache, world=world)
     data = route_envelope.route_data("A", taught, repeats, vocab, lcfg.use_idf)
-    fitted = localisation.fit_model("bow", data, dataclasses.replace(lcfg, target="sqrt"))
+    fitted = study.fit_model("bow", data, dataclasses.replace(lcfg, target="sqrt"))
 
     def target_space(x):  # the predictive distribution of sqrt(matches), noise included
         p = gpenv.predict(fitted, x)

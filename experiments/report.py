@@ -512,6 +512,51 @@ def benchmark_tracking() -> str:
     return block(load("benchmark_tracking"), path, body)
 
 
+def benchmark_vs_pytorch() -> str:
+    path = "results/benchmark_tracking/quick/metrics.json"
+
+    def body(m):
+        t = m.get("tables", {})
+        vs, floor = t.get("vs_pytorch") or {}, t.get("flop_floor") or {}
+        if "skipped" in vs:
+            return f"PyTorch comparison skipped: {vs['skipped']}"
+        rows = [[name, seconds(r.get("dtrack_s")), seconds(r.get("torch_s")),
+                 seconds(r.get("compiled_s")), num(r.get("speedup"), 2) + "x",
+                 num(r.get("speedup_vs_compiled"), 2) + "x",
+                 num(get(floor, name, "fraction"), 2)]
+                for name, r in vs.items() if isinstance(r, dict)]
+        return table(["row (20 frames, one thread)", "dtrack", "PyTorch eager", "torch.compile",
+                      "speedup vs eager", "speedup vs compiled", "fraction of the FLOP floor"],
+                     rows)
+
+    return block(load("benchmark_tracking"), path, body,
+                 "One training step (forward, backward, Adam) of the same network: gru3vo_45 is "
+                 "GRU3_VO (8 maps, 5x5) on 45 x 45 with the warp, dilbias16_100 "
+                 "GRU3DilConvBias_16 on 100 x 100; b1 / b4 the batch size.")
+
+
+def benchmark_memory() -> str:
+    path = "results/benchmark_tracking/quick/metrics.json"
+
+    def body(m):
+        rows = []
+        for name, r in (get(m, "tables", "paper_memory") or {}).items():
+            grid = " x ".join(str(g) for g in r.get("grid", []))
+            rows.append([f"{name} ({r.get('model')}, {grid}, batch {r.get('batch_size')}, "
+                         f"{r.get('seq_len')} frames)",
+                         f"{num(r.get('xla_temp_mb'), 0)} MB", f"{num(r.get('peak_rss_mb'), 0)} MB",
+                         seconds(r.get("step_s")),
+                         f"{num(r.get('remat_xla_temp_mb'), 0)} MB",
+                         f"{num(r.get('remat_peak_rss_mb'), 0)} MB",
+                         seconds(r.get("remat_step_s"))])
+        return table(["paper preset, largest model", "XLA temp", "peak RSS", "training step",
+                      "with --remat: XLA temp", "peak RSS", "training step"], rows)
+
+    return block(load("benchmark_tracking"), path, body,
+                 "Two Adam steps at full shape on CPU, each setting in a fresh process: XLA's "
+                 "compiled temporary buffers, the process's peak RSS and the second step's time.")
+
+
 def benchmark_gp() -> str:
     path = "results/benchmark_gp/quick/metrics.json"
 
@@ -643,6 +688,8 @@ TABLES: dict[str, Callable[[], str]] = {
     "planning": planning,
     "planning_summary": planning_summary,
     "benchmark_tracking": benchmark_tracking,
+    "benchmark_vs_pytorch": benchmark_vs_pytorch,
+    "benchmark_memory": benchmark_memory,
     "benchmark_gp": benchmark_gp,
     "benchmark_dynconv": benchmark_dynconv,
 }

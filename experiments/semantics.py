@@ -50,6 +50,7 @@ import numpy as np
 from dtrack import filter as dt
 from dtrack import metrics, semantic
 from dtrack.bundle import config_to_json
+from dtrack.train import padded_chunks, sequence_batch
 from experiments import figures, moving_sensor, results, tracking
 from experiments import static_intersection as si_exp
 
@@ -190,35 +191,12 @@ def subset(data: dict, n: int) -> dict:
     return {k: v[:n] for k, v in data.items()}
 
 
-def class_labels(data: dict) -> tuple[np.ndarray, np.ndarray]:
-    """semantic.py classes `(N, T, H, W)` int32 (junction class - 1) and the labelled cells:
-    observed returns on a labelled object."""
-    classes = data["classes"].astype(np.int32)
-    labelled = (data["occupancy"] > 0) & (classes > 0)
-    return np.where(labelled, classes - 1, 0), labelled.astype(np.uint8)
-
-
-_tracker_outputs = jax.jit(semantic.tracker_outputs, static_argnums=0)
-
-
-def hidden_states(tcfg: dt.TrackerConfig, tracker: dict, data: dict, shown: np.ndarray,
-                  chunk: int = 8) -> tuple[np.ndarray, np.ndarray]:
-    """The frozen tracker's occupancy logits `(N, T, H, W)` float32 and hidden states
-    `(N, T, H, W, C)` float16 on the tracking schedule, computed once for all head steps."""
-    logits, hidden = [], []
-    for idx, real in tracking.padded_chunks(len(data["ego"]), chunk):
-        occ, h = _tracker_outputs(tcfg, tracker, tracking.batch_of(data, idx, shown))
-        logits.append(np.asarray(occ)[:real])
-        hidden.append(np.asarray(h, np.float16)[:real])
-    return np.concatenate(logits), np.concatenate(hidden)
-
-
 def batches(splits: dict, shown: np.ndarray, cached: dict | None):
     """`make_batch(split, idx)` for `semantic.train_head`; `splits[s]` holds the tracking arrays
     plus `labels` (and `label_mask`); `cached[s]` = (logits, hidden) of a frozen tracker."""
     def make_batch(split, idx):
         d = splits[split]
-        batch = {**tracking.batch_of(d, idx, shown), "labels": d["labels"][idx]}
+        batch = {**sequence_batch(d, idx, shown), "labels": d["labels"][idx]}
         if "label_mask" in d:
             batch["label_mask"] = d["label_mask"][idx].astype(np.float32)
         if cached is not None:
@@ -231,7 +209,7 @@ def batches(splits: dict, shown: np.ndarray, cached: dict | None):
 def predict_all(tcfg, head, params, split: dict, shown, chunk: int = 4) -> dict[str, np.ndarray]:
     """`semantic.predict` over every sequence of `split`, as host arrays."""
     out: dict[str, list] = {}
-    for idx, real in tracking.padded_chunks(len(split["ego"]), chunk):
+    for idx, real in padded_chunks(len(split["ego"]), chunk):
         batch = batches({"test": split}, shown, None)("test", idx)
         for k, v in semantic.predict(tcfg, head, params, batch).items():
             out.setdefault(k, []).append(np.asarray(v)[:real])
@@ -261,7 +239,7 @@ def junction_splits(cfg: Config, binary: bool) -> dict[str, dict]:
             d = labelled_recording(cfg.si, split, n)
         else:
             d = subset(data[split], n)
-        labels, labelled = class_labels(d)
+        labels, labelled = semantic.class_labels(d["classes"], d["occupancy"])
         if binary:
             labels = d["dynamic"].astype(np.int32)
         splits[split] = {**d, "labels": labels, "label_mask": labelled}
@@ -272,7 +250,8 @@ def fit_head(cfg: Config, name: str, tcfg, tracker, head, splits, shown, *, weig
              frozen: bool = True, steps: int | None = None, batch_size: int | None = None):
     """Train one head on the frozen `tracker` (pre-trained or random: errors reach only the
     head), or with `frozen=False` the head and the tracker together."""
-    cached = ({s: hidden_states(tcfg, tracker, splits[s], shown) for s in ("train", "val")}
+    cached = ({s: semantic.frozen_outputs(tcfg, tracker, splits[s], shown)
+               for s in ("train", "val")}
               if frozen else None)
     tc = cfg.optimiser_config(steps=steps, batch_size=batch_size)
     ckpt = (pathlib.Path(cfg.ckpt_root) / EXPERIMENT / cfg.preset / name).resolve()
@@ -440,7 +419,7 @@ def _figures(cfg, out, confusion, preds, binary_preds, curves, shown) -> None:
     _plot_labels(out / "fig4_12_static_dynamic.png", rows, ["#d62728", "#2ca02c"],
                  ["static", "dynamic"], shown,
                  "Fig 4.12: static (red) vs dynamic (green) on the returns, test sequence 0")
-    gt, _ = class_labels(subset(test, 1))
+    gt, _ = semantic.class_labels(test["classes"][:1], test["occupancy"][:1])
     rows = {"ground truth": np.where(labelled, gt[0], -1)}
     rows.update({r: np.where(p["mask"][0], p["labels"][0], -1) for r, p in preds.items()
                  if r in (PRETRAINED[0], NO_PRETRAINING, END_TO_END)})

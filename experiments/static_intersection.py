@@ -258,13 +258,10 @@ def _train_only(cfg: Config, name: str) -> None:
 # ----------------------------------------------------------------------------- evaluation
 def tune_model_free(cfg: Config, train_data: dict) -> tuple[baselines.TrackerParams, dict]:
     """Pick the model-free tracker's parameters by blanked-step F1 on `n_tune` TRAINING
-    sequences; lengths scale with the cell size (defaults are for 0.2 m cells)."""
-    scale = 0.2 / cfg.cell_size
+    sequences, over `dtrack.baselines.tuning_grid`."""
     n = min(cfg.n_tune, len(train_data["ego"]))
     sub = {k: v[:n] for k, v in train_data.items()}
-    grid = baselines.param_grid(
-        baselines.TrackerParams(process_noise=5.0 * scale),
-        gate=[4.0 * scale, 8.0 * scale], cluster_radius=[0, 1], delete_misses=[3, 6])
+    grid = baselines.tuning_grid(cfg.cell_size)
     best, scores = baselines.tune(tracking.observations(sub, cfg.shown_mask), sub["occupancy"],
                                   sub["visibility"], grid, frames=cfg.blanked_mask,
                                   return_scores=True)

@@ -21,6 +21,7 @@ import numpy as np
 
 from dtrack import filter as dt
 from dtrack import baselines, metrics, train
+from dtrack.train import padded_chunks, sequence_batch
 from dtrack.bundle import config_to_json
 
 UINT8_FIELDS = ("visibility", "occupancy", "unoccluded", "dynamic", "layout")
@@ -184,6 +185,10 @@ class TrainingFields(OptimiserFields):
     jobs: int = 1
     """Models trained at once, each in its own process of one XLA thread (one per core is the
     fastest); results agree with `--jobs 1` to float rounding, not bit for bit."""
+    remat: bool = False
+    """Rematerialise every filter step in the backward pass (`jax.checkpoint`): a training step
+    holds the carried states instead of every step's activations, for about one more forward
+    pass of time (long sequences at the paper presets' resolution)."""
 
     def __post_init__(self):
         super().__post_init__()
@@ -203,14 +208,6 @@ class TrainingFields(OptimiserFields):
         return self.optimiser_config(seed=self.init_seed + run)
 
 
-def padded_chunks(n: int, chunk: int):
-    """Index arrays `(chunk,)` covering 0..n-1 in order, the last one padded by repeating its
-    last index so that every call has one shape (one compilation), with how many are real."""
-    for start in range(0, n, chunk):
-        idx = np.arange(start, min(start + chunk, n))
-        yield np.concatenate([idx, np.full(chunk - len(idx), idx[-1])]), len(idx)
-
-
 def materialise(sample: Callable[..., object], *inputs: np.ndarray,
                 chunk: int = 64) -> dict[str, np.ndarray]:
     """Run a vmapped simulator `sample(*inputs) -> Sequence` over `inputs` (arrays of one
@@ -228,20 +225,6 @@ def materialise(sample: Callable[..., object], *inputs: np.ndarray,
                     value = value.astype(np.uint8 if name in UINT8_FIELDS else np.int8)
                 parts.setdefault(name, []).append(value)
     return {k: np.concatenate(v) for k, v in parts.items()}
-
-
-def batch_of(data: dict[str, np.ndarray], idx: np.ndarray, shown: np.ndarray,
-             keep: np.ndarray | None = None) -> dict:
-    """A float32 batch for `dt.sequence_loss`; with the layout when `data` has one, and `keep`
-    (T, H, W) bool, cells that stay visible while blanked, when given."""
-    batch = {"visibility": data["visibility"][idx].astype(np.float32),
-             "occupancy": data["occupancy"][idx].astype(np.float32),
-             "ego": data["ego"][idx].astype(np.float32), "shown": shown}
-    if "layout" in data:
-        batch["layout"] = data["layout"][idx].astype(np.float32)
-    if keep is not None:
-        batch["keep"] = keep
-    return batch
 
 
 def observations(data: dict, shown: np.ndarray) -> np.ndarray:
@@ -298,7 +281,7 @@ def train_tracker(cfg: dt.TrackerConfig, init_key: jax.Array, train_data: dict, 
                   shown: np.ndarray, train_cfg: train.TrainConfig,
                   ckpt_dir: pathlib.Path | None, progress: bool = True,
                   keep: np.ndarray | None = None, data_seed: int | None = None,
-                  desc: str = "fit") -> train.FitResult:
+                  desc: str = "fit", remat: bool = False) -> train.FitResult:
     """Self-supervised training of `cfg` (loss on visible cells, blanked inputs), resumable;
     the checkpoints carry `fingerprint(...)` of the run. An empty `val_data` (no sequences)
     trains without validation."""
@@ -306,11 +289,11 @@ def train_tracker(cfg: dt.TrackerConfig, init_key: jax.Array, train_data: dict, 
 
     def loss_fn(p, batch, key):
         del key
-        loss, _ = dt.sequence_loss(cfg, p, batch)
+        loss, _ = dt.sequence_loss(cfg, p, batch, remat=remat)
         return loss, {}
 
     def make_batch(split, idx):
-        return batch_of(train_data if split == "train" else val_data, idx, shown, keep)
+        return sequence_batch(train_data if split == "train" else val_data, idx, shown, keep)
 
     n_val = len(val_data["ego"]) if "ego" in val_data else 0  # materialise() of no keys is {}
     return train.fit(params, loss_fn, make_batch, len(train_data["ego"]), n_val, train_cfg,
@@ -335,7 +318,8 @@ def train_and_select(cfg, tcfg: dt.TrackerConfig, data: dict, shown: np.ndarray,
                             data["val"], shown, cfg.train_config(run), ckpt,
                             progress=cfg.progress, keep=keep,
                             data_seed=getattr(cfg, "data_seed", None),
-                            desc=f"{label or tcfg.name} run {run}")
+                            desc=f"{label or tcfg.name} run {run}",
+                            remat=getattr(cfg, "remat", False))
         summaries.append({"run": run, "best_val_loss": fit.best_val, "best_step": fit.best_step,
                           "epochs_to_converge": fit.best_step * cfg.batch_size / n_train,
                           "steps_run": fit.steps_run, "stopped_early": fit.stopped_early,
@@ -383,7 +367,7 @@ def predict_probs(cfg: dt.TrackerConfig, params: dict, data: dict, shown: np.nda
     out = []
     for start in range(0, len(data["ego"]), batch_size):
         idx = np.arange(start, min(start + batch_size, len(data["ego"])))
-        out.append(np.asarray(fn(params, batch_of(data, idx, shown, keep))))
+        out.append(np.asarray(fn(params, sequence_batch(data, idx, shown, keep))))
     return np.concatenate(out)
 
 

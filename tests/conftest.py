@@ -1,15 +1,32 @@
-"""Fixtures shared by the test modules, and strict JAX for the whole session.
+"""Fixtures shared by the test modules, strict JAX and one compilation cache for the session.
 
 Strict JAX: implicit rank promotion raises and dtype promotion is strict, here and in every
 subprocess the tests start (the settings travel as environment variables), so a broadcast or a
 promotion the code did not spell out fails a test instead of passing silently. The library
 lets optax's updates run under standard promotion (optax mixes float decays with int32 step
 counts); everything else is explicit.
+
+Compilation cache: the suite is bound by XLA compilation, and the workers and the CLI
+subprocesses compile many of the same programs (the smoke trackers, the simulators). Every
+process of the session shares JAX's persistent compilation cache in
+`PREDICTIVE_SENSING_TEST_CACHE` (default `~/.cache/predictive-sensing/jax-tests`, apart from
+the CLIs' own cache). A cached program is the compiled program, so no value changes.
+
+Scheduling: the test files run one per worker at a time (`--dist loadgroup`, one group per
+file), except the files whose experiment smoke runs share trained trackers through
+`smoke_ckpt_root`: they form one group, so they run on one worker and restore each other's
+checkpoints instead of training them again.
 """
 import os
+import pathlib
 
 os.environ["JAX_NUMPY_RANK_PROMOTION"] = "raise"
 os.environ["JAX_NUMPY_DTYPE_PROMOTION"] = "strict"
+_CACHE = pathlib.Path(os.environ.get("PREDICTIVE_SENSING_TEST_CACHE",
+                                     "~/.cache/predictive-sensing/jax-tests")).expanduser()
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
 
 import jax  # noqa: E402  (after the environment, which jax reads on import)
 import pytest  # noqa: E402
@@ -37,8 +54,26 @@ def pytest_addoption(parser):
                      help="write the fault ledger (every bad input or fault, by outcome) as JSON")
 
 
+# Files whose smoke runs train or restore the same smoke trackers (see smoke_ckpt_root), in the
+# order they run: the trainers of the junction and moving-sensor trackers before their readers.
+SHARED_TRACKERS = ("test_static_intersection.py", "test_experiments.py", "test_reproduce.py",
+                   "test_recorded.py", "test_semantics_experiment.py")
+
+
+@pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
-    """Tests marked slow are skipped unless --slow is given or -m selects them."""
+    """Groups for `--dist loadgroup` (one per file, one for SHARED_TRACKERS, in its order);
+    tests marked slow are skipped unless --slow is given or -m selects them."""
+    rank = {name: i for i, name in enumerate(SHARED_TRACKERS)}
+    shared = sorted((it for it in items if it.path.name in rank),
+                    key=lambda it: rank[it.path.name])  # stable: file order kept within
+    slots = iter(shared)
+    items[:] = [next(slots) if it.path.name in rank else it for it in items]
+    for item in items:
+        name = item.path.name
+        group = "shared_trackers" if name in SHARED_TRACKERS else name
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(group))
     if config.getoption("--slow") or "slow" in (config.getoption("-m") or ""):
         return
     skip = pytest.mark.skip(reason="slow: run with --slow (or -m slow)")

@@ -232,6 +232,18 @@ def test_param_grid_is_the_product():
                                                           for q in (1.0, 2.0, 3.0)}
 
 
+def test_tuning_grid_keeps_lengths_in_metres():
+    fine, coarse = bl.tuning_grid(0.2), bl.tuning_grid(0.4)
+    assert len(fine) == len(coarse) == 8
+    assert {(p.gate, p.cluster_radius, p.delete_misses) for p in fine} == {
+        (g, r, m) for g in (4.0, 8.0) for r in (0, 1) for m in (3, 6)}
+    for a, b in zip(fine, coarse):  # half the cells at twice the cell size: same metres
+        assert b.gate == a.gate / 2 and b.process_noise == a.process_noise / 2
+        assert (b.cluster_radius, b.delete_misses) == (a.cluster_radius, a.delete_misses)
+    with pytest.raises(ValueError, match="cell_size"):
+        bl.tuning_grid(0.0)
+
+
 def _random_obs(seed, T=6, H=9, W=11):
     rng = np.random.default_rng(seed)
     vis = (rng.random((T, H, W)) < 0.6).astype(np.float32)

@@ -4,7 +4,8 @@ import json
 import numpy as np
 import pytest
 
-from experiments import moving_sensor, results
+from dtrack import train
+from experiments import moving_sensor, results, tracking
 
 
 def test_moving_sensor_smoke_writes_spec_results(tmp_path, smoke_ckpt_root):
@@ -78,7 +79,9 @@ def test_cli_enables_the_compilation_cache_and_importing_the_libraries_does_not(
             "before = jax.config.jax_compilation_cache_dir\n"
             "results.preset_cli(moving_sensor.PRESETS, 'quick', 'doc', args=sys.argv[1:])\n"
             "print(before, jax.config.jax_compilation_cache_dir)")
-    env = {**__import__("os").environ, "PREDICTIVE_SENSING_CACHE": str(tmp_path)}
+    env = {k: v for k, v in __import__("os").environ.items()
+           if k != "JAX_COMPILATION_CACHE_DIR"}  # the test session's own cache (conftest.py)
+    env["PREDICTIVE_SENSING_CACHE"] = str(tmp_path)
     outs = [subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True,
                            check=True, env=env).stdout.split()
             for args in ([], ["smoke", "--no-compile-cache"])]
@@ -107,5 +110,5 @@ def test_materialise_pads_chunks_to_one_shape_and_keeps_values():
     assert data["visibility"].dtype == np.uint8 and data["classes"].dtype == np.int8
     assert np.array_equal(data["visibility"], whole.visibility)
     assert np.array_equal(data["classes"], whole.classes)
-    assert [(list(i), r) for i, r in tracking.padded_chunks(5, 2)] == [
+    assert [(list(i), r) for i, r in train.padded_chunks(5, 2)] == [
         ([0, 1], 2), ([2, 3], 2), ([4, 4], 1)]

@@ -186,6 +186,21 @@ def test_training_loss_and_gradients_equal_plain_convolutions(name, overrides):
         assert rel < 1e-5, (jax.tree_util.keystr(path), rel)
 
 
+def test_rematerialised_training_has_the_same_loss_and_gradients_and_saves_memory():
+    cfg, params = _setup("GRU3_VO")
+    obs = _obs(jax.random.key(17), (2,), t=8)
+    batch = {"visibility": obs[..., 0], "occupancy": obs[..., 1], "shown": jnp.arange(8) < 4,
+             "ego": jax.random.normal(jax.random.key(18), (2, 8, 3)) * 0.3}
+    compiled = [jax.jit(jax.value_and_grad(lambda p, r=remat: dt.sequence_loss(
+        cfg, p, batch, remat=r)[0])).lower(params).compile() for remat in (False, True)]
+    (want_loss, want), (got_loss, got) = (c(params) for c in compiled)
+    assert float(got_loss) == pytest.approx(float(want_loss), rel=1e-6)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+    plain, remat = (c.memory_analysis().temp_size_in_bytes for c in compiled)
+    assert remat < plain  # the per-step activations are no longer stored
+
+
 @pytest.mark.parametrize("name", ["GRU3_VO", "GRU3DilConvBias_16", "RNN16_encoder"])
 def test_pytorch_reference_has_the_same_parameters_loss_and_gradients(name):
     # experiments.torch_reference (the speed comparison's PyTorch twin) computes this filter.

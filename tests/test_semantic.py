@@ -66,6 +66,29 @@ def test_run_hidden_stacks_every_layer_and_matches_run(tiny):
     assert sem.head_inputs(cfg, last, hidden).shape[-1] == 4
 
 
+def test_frozen_outputs_equal_one_run_over_padded_chunks(tiny):
+    cfg, params = tiny
+    scenes = _toy_scenes(5)
+    data = {"visibility": scenes["visibility"], "occupancy": scenes["occupancy"],
+            "ego": np.zeros((5, T, 3), np.float32)}
+    shown = np.array([True, True, False])
+    logits, hidden = sem.frozen_outputs(cfg, params, data, shown, chunk=2)  # chunks 2, 2, 1+pad
+    obs = dt.blank_inputs(jnp.stack([data["visibility"], data["occupancy"]], -1), shown)
+    ref_logits, ref_hidden, _ = dt.run_hidden(cfg, params, obs)
+    assert logits.dtype == np.float32 and hidden.dtype == np.float16
+    np.testing.assert_allclose(logits, ref_logits, atol=1e-5)
+    np.testing.assert_allclose(hidden, np.asarray(ref_hidden, np.float16), atol=1e-3)
+
+
+def test_class_labels_follow_the_semantic_convention():
+    classes = np.array([[[[0, 1, 2, 3, 4, 4]]]], np.int8)  # free, static, ped, cyc, veh, veh
+    occupancy = np.array([[[[1, 1, 1, 1, 1, 0]]]], np.uint8)
+    labels, labelled = sem.class_labels(classes, occupancy)
+    assert labelled.tolist() == [[[[0, 1, 1, 1, 1, 0]]]]
+    assert labels[labelled > 0].tolist() == [0, 1, 2, 3]  # background, ped., cyc., vehicle
+    assert labels.dtype == np.int32 and labelled.dtype == np.uint8
+
+
 @pytest.mark.parametrize("head, out", [(sem.multiclass_head(), (2, 5, 6, 4)),
                                        (sem.binary_head(), (2, 5, 6)),
                                        (sem.decoder_head(hidden_features=3), (2, 5, 6))])

@@ -83,14 +83,6 @@ def test_no_pretraining_row_is_the_frozen_random_tracker():
     assert short == [*semantics.PRETRAINED, no_pre]
 
 
-def test_class_labels_follow_semantic_convention():
-    classes = np.array([[[[0, 1, 2, 3, 4, 4]]]], np.int8)  # free, static, ped, cyc, veh, veh
-    occupancy = np.array([[[[1, 1, 1, 1, 1, 0]]]], np.uint8)
-    labels, labelled = semantics.class_labels({"classes": classes, "occupancy": occupancy})
-    assert labelled.tolist() == [[[[0, 1, 1, 1, 1, 0]]]]
-    assert labels[labelled > 0].tolist() == [0, 1, 2, 3]  # background, ped., cyc., vehicle
-
-
 @pytest.mark.parametrize("args,match", [
     (["smoke", "--steps", "0"], "--steps must be >= 1, got 0"),
     (["smoke", "--trackers", "nope"], "--trackers must be one of"),
