@@ -114,10 +114,12 @@ def _over_members(fn, *members, how: str | None = None):
     return jax.lax.map(lambda xs: fn(*xs), members)
 
 
-def sequence_loss(cfg: TrackerConfig, params: dict, batch: dict) -> tuple[jax.Array, dict]:
-    """Sum over members of `dt.sequence_loss` on one shared `batch`; aux `{'logits': (K, B, T, H,
-    W), 'member_loss': (K,)}`. Not input-checked: it is jitted inside the training loop."""
-    losses, aux = _over_members(lambda p: dt.sequence_loss(cfg, p, batch), params)
+def sequence_loss(cfg: TrackerConfig, params: dict, batch: dict,
+                  remat: bool = False) -> tuple[jax.Array, dict]:
+    """Sum over members of `dt.sequence_loss` on one shared `batch` (`remat`: rematerialise each
+    filter step in the backward pass); aux `{'logits': (K, B, T, H, W), 'member_loss': (K,)}`.
+    Not input-checked: it is jitted inside the training loop."""
+    losses, aux = _over_members(lambda p: dt.sequence_loss(cfg, p, batch, remat=remat), params)
     return jnp.sum(losses), {"logits": aux["logits"], "member_loss": losses}
 
 
@@ -191,19 +193,19 @@ def mean_and_spread(probs) -> tuple[jax.Array, jax.Array]:
 
 
 def fit(cfg: TrackerConfig, params: dict, make_batch, n_train: int, n_val: int,
-        train_cfg, **fit_kwargs):
+        train_cfg, remat: bool = False, **fit_kwargs):
     """Train the ensemble `params` with `dtrack.train.fit` (resumable, one jitted step for all K
     members). `make_batch(split, idx)` gives `dt.sequence_loss` batches; `fit_kwargs` go to
     `train.fit` (ckpt_dir, progress, desc, fingerprint). Early stopping follows the summed
     validation loss, so the members are kept from one common step. `train_cfg` is a
-    `dtrack.train.TrainConfig`; returns its `FitResult`."""
+    `dtrack.train.TrainConfig`; `remat` as in `sequence_loss`; returns its `FitResult`."""
     from dtrack import train  # the training loop (optax, orbax) loads only when training
 
     _check_params(cfg, params)
 
     def loss_fn(p, batch, key):
         del key
-        loss, aux = sequence_loss(cfg, p, batch)
+        loss, aux = sequence_loss(cfg, p, batch, remat)
         return loss, {"member_loss_max": jnp.max(aux["member_loss"])}
 
     return train.fit(params, loss_fn, make_batch, n_train, n_val, train_cfg, **fit_kwargs)

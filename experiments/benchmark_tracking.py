@@ -481,11 +481,19 @@ def paper_shape(experiment: str) -> tuple[dt.TrackerConfig, int, int]:
     return tcfg, int(cfg.batch_size), int(cfg.seq_len)
 
 
-def memory_worker() -> None:
-    """Entry of `_paper_memory_row`'s subprocess: two Adam steps of one paper preset's training
-    step; prints XLA's memory analysis, the step times and the peak RSS as JSON."""
-    import resource
+def _peak_rss_mb() -> float:
+    """This process's peak resident set (VmHWM). Unlike getrusage's ru_maxrss, which a child
+    inherits from its parent across fork and exec, it starts afresh with the new program."""
+    for line in pathlib.Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    import resource  # not Linux: the best available
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
+
+def memory_worker() -> None:
+    """Entry of `paper_memory_row`'s subprocess: two Adam steps of one paper preset's training
+    step; prints XLA's memory analysis, the step times and the peak RSS as JSON."""
     spec = json.loads(sys.argv[1])
     tcfg, b, t = paper_shape(spec["experiment"])
     batch = jax.tree.map(jnp.asarray, synthetic_batch(tcfg, b, t))
@@ -501,7 +509,7 @@ def memory_worker() -> None:
             return optax.apply_updates(p, updates), o, value
 
     opt = tx.init(params)
-    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    rss0 = _peak_rss_mb()
     t0 = time.perf_counter()
     compiled = jax.jit(train_step).lower(params, opt, batch).compile()
     t1 = time.perf_counter()
@@ -518,7 +526,7 @@ def memory_worker() -> None:
         "grid": list(tcfg.grid_shape), "hidden_maps": sum(tcfg.hidden_features),
         "xla_temp_mb": mb(mem.temp_size_in_bytes), "xla_argument_mb": mb(mem.argument_size_in_bytes),
         "xla_output_mb": mb(mem.output_size_in_bytes),
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "peak_rss_mb": _peak_rss_mb(),
         "rss_before_compile_mb": rss0, "compile_s": t1 - t0, "step_s": times[1],
         "losses": losses}), flush=True)
 

@@ -196,7 +196,7 @@ def train_ensemble(cfg: Config, data: dict):
     finger = {**tracking.fingerprint(tcfg, data["train"], data["val"], shown,
                                      data_seed=cfg.data_seed), "members": cfg.members}
     return ensemble.fit(tcfg, params, make, cfg.n_train, cfg.n_val, cfg.train_config(0),
-                        ckpt_dir=ckpt.resolve(), progress=cfg.progress,
+                        remat=cfg.remat, ckpt_dir=ckpt.resolve(), progress=cfg.progress,
                         desc=f"GRU3_VO ensemble K={cfg.members}", fingerprint=finger)
 
 

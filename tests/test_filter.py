@@ -161,15 +161,13 @@ def test_bad_inputs_raise_clear_errors():
 
 @pytest.mark.parametrize("name,overrides", [
     ("GRU3_VO", {"layers": tuple(LayerSpec("gru", 8, 5) for _ in range(3))}),
-    ("GRU3DilConvBias_16", {}), ("RNN16_encoder", {}), ("DynamicKernels", {}),
-    ("DynamicBiases", {})])
+    ("GRU3DilConvBias_16", {}), ("RNN16_encoder", {}), ("DynamicKernels", {})])
 def test_training_loss_and_gradients_equal_plain_convolutions(name, overrides):
     # The shipped formulation (stacked-part convolutions, split weight gradients, the decoder by
-    # taps) against the same filter on plain lax convolutions and JAX's own autodiff.
+    # taps, the per-pixel kernels' convolution) against the same filter on plain lax
+    # convolutions and JAX's own autodiff. DynamicBiases adds no custom gradient beyond these
+    # (its biases are plain additions); test_context checks its gradients reach the layout net.
     cfg, params = _setup(name, **overrides)
-    if cfg.dynamic == "biases":  # its heads start at zero, which would zero the trunk's gradients
-        params = jax.tree.map(lambda x: x + 0.1 * jax.random.normal(jax.random.key(16), x.shape),
-                              params)
     obs = _obs(jax.random.key(10), (2,), t=6)
     batch = {"visibility": obs[..., 0], "occupancy": obs[..., 1], "shown": jnp.arange(6) < 3,
              "ego": jax.random.normal(jax.random.key(11), (2, 6, 3)) * jnp.array([[[0.5, 0.5, 0.2]]])}

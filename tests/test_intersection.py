@@ -110,9 +110,11 @@ def test_observed_returns_lie_on_objects(batch, ideal_batch):
 
 
 def test_ideal_params_draw_no_artefacts_and_the_default_laser_does():
-    state = it.init(jax.random.PRNGKey(3), CFG, it.IntersectionParams.ideal())
+    state = jax.jit(it.init, static_argnums=1)(jax.random.PRNGKey(3), CFG,
+                                               it.IntersectionParams.ideal())
+    advance = jax.jit(it._advance, static_argnums=2)  # one compile instead of op-by-op dispatch
     for _ in range(3):
-        state = it._advance(jax.random.PRNGKey(4), state, CFG, it.IntersectionParams.ideal())
+        state = advance(jax.random.PRNGKey(4), state, CFG, it.IntersectionParams.ideal())
     observe = jax.jit(it.observe, static_argnums=1)
     key = jax.random.PRNGKey(5)
     ideal = it.IntersectionParams.ideal()
