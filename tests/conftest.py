@@ -10,8 +10,7 @@ Compilation cache: the suite is bound by XLA compilation, and the workers and th
 subprocesses compile many of the same programs (the smoke trackers, the simulators). Every
 process of the session shares JAX's persistent compilation cache in
 `PREDICTIVE_SENSING_TEST_CACHE` (default `~/.cache/predictive-sensing/jax-tests`, apart from
-the CLIs' own cache; about 40 MB per run of the suite, least recently used entries evicted
-beyond 1 GiB). A cached program is the compiled program, so no value changes.
+the CLIs' own cache). A cached program is the compiled program, so no value changes.
 
 Scheduling: the test files run one per worker at a time (`--dist loadgroup`, one group per
 file), except the files whose experiment smoke runs share trained trackers through
@@ -28,7 +27,6 @@ _CACHE = pathlib.Path(os.environ.get("PREDICTIVE_SENSING_TEST_CACHE",
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
-os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(2 ** 30))  # LRU beyond 1 GiB
 
 import jax  # noqa: E402  (after the environment, which jax reads on import)
 import pytest  # noqa: E402
