@@ -291,15 +291,23 @@ def _timed_once(run) -> float:
     return time.perf_counter() - t0
 
 
+def _adam_step(tcfg: dt.TrackerConfig, tx, remat: bool = False):
+    """`(params, opt_state, batch) -> (params, opt_state, loss)`: the value and gradient of the
+    sequence loss and one `tx` update, the work timed against PyTorch's training step."""
+    def train_step(p, o, b):
+        value, grads = jax.value_and_grad(
+            lambda q: dt.sequence_loss(tcfg, q, b, remat=remat)[0])(p)
+        with jax.numpy_dtype_promotion("standard"):  # optax mixes float and int32 (its step)
+            updates, o = tx.update(grads, o, p)
+            return optax.apply_updates(p, updates), o, value
+    return train_step
+
+
 def _jax_session(spec: dict, params, batch) -> tuple[dict, dict, object]:
     tcfg, _ = row_config(spec["row"])
     loss = lambda p, b: dt.sequence_loss(tcfg, p, b)[0]
     tx = optax.adam(1e-3)
-
-    def train_step(p, o, b):
-        value, grads = jax.value_and_grad(loss)(p, b)
-        updates, o = tx.update(grads, o, p)
-        return optax.apply_updates(p, updates), o, value
+    train_step = _adam_step(tcfg, tx)
 
     batch = jax.tree.map(jnp.asarray, batch)
     state = [jax.tree.map(jnp.asarray, params), None]
@@ -499,15 +507,7 @@ def memory_worker() -> None:
     batch = jax.tree.map(jnp.asarray, synthetic_batch(tcfg, b, t))
     params = dt.init_params(jax.random.key(0), tcfg)
     tx = optax.adam(1e-3)
-    remat = bool(spec["remat"])
-
-    def train_step(p, o, bt):
-        value, grads = jax.value_and_grad(lambda q: dt.sequence_loss(tcfg, q, bt,
-                                                                     remat=remat)[0])(p)
-        with jax.numpy_dtype_promotion("standard"):
-            updates, o = tx.update(grads, o, p)
-            return optax.apply_updates(p, updates), o, value
-
+    train_step = _adam_step(tcfg, tx, bool(spec["remat"]))
     opt = tx.init(params)
     rss0 = _peak_rss_mb()
     t0 = time.perf_counter()

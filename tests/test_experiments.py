@@ -4,7 +4,6 @@ import json
 import numpy as np
 import pytest
 
-from dtrack import train
 from experiments import moving_sensor, results, tracking
 
 
@@ -93,8 +92,6 @@ def test_materialise_pads_chunks_to_one_shape_and_keeps_values():
     """The simulator always sees `chunk` keys (one compilation); padding changes no sequence."""
     import types
 
-    from experiments import tracking
-
     seen = []
 
     def sample(keys):
@@ -110,5 +107,3 @@ def test_materialise_pads_chunks_to_one_shape_and_keeps_values():
     assert data["visibility"].dtype == np.uint8 and data["classes"].dtype == np.int8
     assert np.array_equal(data["visibility"], whole.visibility)
     assert np.array_equal(data["classes"], whole.classes)
-    assert [(list(i), r) for i, r in train.padded_chunks(5, 2)] == [
-        ([0, 1], 2), ([2, 3], 2), ([4, 4], 1)]

@@ -253,3 +253,25 @@ def test_fit_argument_validation():
     with pytest.raises(ValueError, match="scalar"):
         train.fit(P0, lambda p, b, k: (b["x"] @ p["w"], {}), make_data(), 64, 0, CFG,
                   progress=False)
+
+
+def test_padded_chunks_cover_every_index_in_order_and_pad_the_last():
+    assert [(list(i), r) for i, r in train.padded_chunks(5, 2)] == [
+        ([0, 1], 2), ([2, 3], 2), ([4, 4], 1)]
+
+
+def test_sequence_batch_takes_rows_as_float32_with_layout_and_keep():
+    rng = np.random.default_rng(0)
+    data = {"visibility": rng.integers(0, 2, (4, 3, 2, 2), dtype=np.uint8),
+            "occupancy": rng.integers(0, 2, (4, 3, 2, 2), dtype=np.uint8),
+            "ego": rng.normal(size=(4, 3, 3)), "layout": np.ones((4, 2, 2, 1), np.uint8)}
+    shown, keep = np.array([True, False, True]), np.zeros((3, 2, 2), bool)
+    batch = train.sequence_batch(data, np.array([2, 0]), shown, keep)
+    assert set(batch) == {"visibility", "occupancy", "ego", "layout", "shown", "keep"}
+    for k in ("visibility", "occupancy", "ego", "layout"):
+        assert batch[k].dtype == np.float32
+        np.testing.assert_array_equal(batch[k], data[k][[2, 0]].astype(np.float32))
+    assert batch["shown"] is shown and batch["keep"] is keep
+    no_layout = train.sequence_batch({k: v for k, v in data.items() if k != "layout"},
+                                     np.array([1]), shown)
+    assert set(no_layout) == {"visibility", "occupancy", "ego", "shown"}
