@@ -48,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from dtrack import cell, conv, semantic
+from dtrack import conv, semantic
 from dtrack import filter as dt
 from dtrack.cell import conv_flops, network_convolutions, training_flops
 from dtrack.configs import with_features

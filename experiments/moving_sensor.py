@@ -26,6 +26,7 @@ from dtrack import metrics
 from dtrack import filter as dt
 from dtrack.configs import with_features
 from experiments import figures, results, tracking
+from sims import datasets
 from sims import moving_sensor as ms
 
 EXPERIMENT = "moving_sensor"
@@ -55,6 +56,10 @@ class Config(tracking.TrainingFields):
     """Kernel size of the GRU convolutions (thesis GRU3: 7)."""
     n_examples: int = 2
     """Qualitative test sequences drawn per dataset."""
+    train_only: bool = False
+    """Train `models` on `datasets` (or restore them), write their bundles and stop: no
+    evaluation, no metrics. Bundles go to <ckpt_root>/moving_sensor/<preset>/bundles/
+    dataset<d>_<model> (always written; the semantics study reads them)."""
 
     def __post_init__(self):
         super().__post_init__()
@@ -80,6 +85,10 @@ class Config(tracking.TrainingFields):
     @property
     def shown_mask(self) -> np.ndarray:
         return tracking.schedule(self.seq_len, self.shown, self.seq_len - self.shown)
+
+    @property
+    def split_sizes(self) -> dict[str, int]:
+        return {"train": self.n_train, "val": self.n_val, "test": self.n_test}
 
 
 PRESETS = {
@@ -112,15 +121,14 @@ def tracker_config(cfg: Config, name: str, dataset: int) -> dt.TrackerConfig:
 
 
 def make_datasets(cfg: Config, dataset: int) -> dict[str, dict]:
-    sim_cfg = sim_config(cfg, dataset)
-    params = ms.MovingSensorParams()
-    sample = lambda keys: ms.sample_batch(keys, sim_cfg, params)
-    chunk = min(64, max(cfg.n_train, cfg.n_val, cfg.n_test))  # one shape: one compilation
-    train_keys = ms.dataset_keys(cfg.data_seed, "train", cfg.n_train + cfg.n_val)
-    test_keys = ms.dataset_keys(cfg.data_seed, "test", cfg.n_test)
-    return {"train": tracking.materialise(sample, train_keys[:cfg.n_train], chunk=chunk),
-            "val": tracking.materialise(sample, train_keys[cfg.n_train:], chunk=chunk),
-            "test": tracking.materialise(sample, test_keys, chunk=chunk)}
+    return datasets.moving_sensor_splits(sim_config(cfg, dataset), ms.MovingSensorParams(),
+                                         cfg.data_seed, cfg.split_sizes)
+
+
+def data_spec(cfg: Config, dataset: int) -> dict:
+    """`sims.datasets` description of `make_datasets(cfg, dataset)` (recorded in bundles)."""
+    return datasets.moving_sensor_spec(sim_config(cfg, dataset), ms.MovingSensorParams(),
+                                       cfg.data_seed, cfg.split_sizes)
 
 
 def evaluate(cfg: Config, tcfg: dt.TrackerConfig, params: dict, test: dict):
@@ -141,6 +149,17 @@ def train_model(cfg: Config, dataset: int, model: str, data: dict | None = None)
                                      label=f"dataset{dataset} {model}")
 
 
+def save_bundle(cfg: Config, dataset: int, model: str, params: dict,
+                runs: list[dict]) -> pathlib.Path:
+    """Bundle `dataset<d>_<model>` of a trained tracker with its data spec
+    (`tracking.bundle_dir`); one filter step is one simulator step (`step_period` 1)."""
+    return tracking.save_tracker_bundle(
+        tracking.bundle_dir(cfg.ckpt_root, EXPERIMENT, cfg.preset) / f"dataset{dataset}_{model}",
+        tracker_config(cfg, model, dataset), params, runs, step_period=1.0,
+        experiment=EXPERIMENT, preset=cfg.preset, data=data_spec(cfg, dataset),
+        shown=cfg.shown_mask, command=results.command_line())
+
+
 def _train_only(cfg: Config, dataset: int, model: str) -> None:
     train_model(cfg, dataset, model)
 
@@ -150,7 +169,7 @@ def main(cfg: Config) -> dict:
     out = cfg.out_dir
     out.mkdir(parents=True, exist_ok=True)
     blanked = ~cfg.shown_mask
-    curves, tables, runs_table = {}, {"blanked_mean_f1": {}, "shown_mean_f1": {}}, {}
+    curves, tables, runs_table, bundles = {}, {"blanked_mean_f1": {}, "shown_mean_f1": {}}, {}, []
     tracking.run_parallel(_train_only, [(cfg, d, m) for d in cfg.datasets for m in cfg.models],
                           cfg.jobs)
     for dataset in cfg.datasets:
@@ -159,9 +178,14 @@ def main(cfg: Config) -> dict:
         probs = {}
         for model in cfg.models:
             params, runs = train_model(cfg, dataset, model, data)
+            bundles.append(str(save_bundle(cfg, dataset, model, params, runs)))
+            if cfg.train_only:
+                continue
             probs[model] = evaluate(cfg, tracker_config(cfg, model, dataset), params,
                                     data["test"])[0]
             runs_table[f"{name}/{model}"] = {"params": dt.count_params(params), "runs": runs}
+        if cfg.train_only:
+            continue
         grid = sim_config(cfg, dataset).grid
         memories = tracking.memory_baselines(data["test"], cfg.shown_mask, grid.cell_size,
                                              grid.centre)
@@ -177,6 +201,8 @@ def main(cfg: Config) -> dict:
                                f"{cfg.n_test} seq.)")
         figures.plot_example_sequences(out, data["test"], probs, name, cfg.shown_mask,
                                        cfg.n_examples)
+    if cfg.train_only:
+        return {"bundles": bundles}
     runtime = time.perf_counter() - t0
     seeds = [cfg.data_seed, *range(cfg.init_seed, cfg.init_seed + cfg.runs)]
     path = results.write_metrics(out, experiment=EXPERIMENT, preset=cfg.preset, seeds=seeds,

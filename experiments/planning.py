@@ -42,6 +42,7 @@ from experiments import envelope_study as study
 from gpenv import costmap, features
 from gpenv import envelope as route_envelope
 from planner import astar, closedloop, envelope, predictors
+from sims import datasets
 from sims import crossing as cr
 from sims.teach_repeat import runs
 from sims.teach_repeat.collect import collect_route, run_scene, vocabulary_descriptors
@@ -181,9 +182,9 @@ def make_datasets(cfg: Config) -> dict[str, dict]:
     sample = lambda keys: cr.sample_batch(keys, cfg.sim, cfg.world)
     chunk = min(32, max(cfg.n_train, cfg.n_val, cfg.n_test))
     train_keys = cr.dataset_keys(cfg.data_seed, "train", cfg.n_train + cfg.n_val)
-    return {"train": tracking.materialise(sample, train_keys[:cfg.n_train], chunk=chunk),
-            "val": tracking.materialise(sample, train_keys[cfg.n_train:], chunk=chunk),
-            "test": tracking.materialise(sample, cr.dataset_keys(cfg.data_seed, "test",
+    return {"train": datasets.materialise(sample, train_keys[:cfg.n_train], chunk=chunk),
+            "val": datasets.materialise(sample, train_keys[cfg.n_train:], chunk=chunk),
+            "test": datasets.materialise(sample, cr.dataset_keys(cfg.data_seed, "test",
                                                                  cfg.n_test), chunk=chunk)}
 
 

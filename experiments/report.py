@@ -390,6 +390,39 @@ def drive() -> str:
                  "extract stands in for the thesis's Oxford drive.")
 
 
+def chapter5() -> str:
+    """One row per data set of chapter 5 (simulated, recorded, driven), each with its command:
+    mean F1 over the blanked steps of the warped and unwarped trackers and the warped memory."""
+    sources = {"moving_sensor": load("moving_sensor"), "recorded": load("recorded"),
+               "drive": load("drive")}
+    if all(m is None for m in sources.values()):
+        return "No results yet: `results/{moving_sensor,recorded,drive}/quick/metrics.json` missing."
+    rows = []
+    ms, rec, drv = sources["moving_sensor"], sources["recorded"], sources["drive"]
+    for ds, label in (("dataset1", "Dataset 1, static objects (simulated)"),
+                      ("dataset2", "Dataset 2, static and dynamic (simulated)")):
+        means = get(ms or {}, "tables", "blanked_mean_f1", ds)
+        if means:
+            vo, no_vo = (THESIS_FIG_5_12_5_15[ds][k].split(" (") for k in ("GRU3_VO", "GRU3_no_VO"))
+            rows.append([label] + [num(means.get(k)) for k in
+                                   ("GRU3_VO", "GRU3_no_VO", "last_observed_warped")]
+                        + [f"VO {vo[0]}, no VO {no_vo[0]} ({vo[1]}", f"`{command_of(ms)}`"])
+    for log, means in (get(rec or {}, "tables", "blanked_mean_f1") or {}).items():
+        rows.append([f"{log} log (real SICK laser, beyond the thesis)"]
+                    + [num(means.get(k)) for k in ("GRU3_VO", "GRU3_no_VO", "last_observed_warped")]
+                    + ["-", f"`{command_of(rec)}`"])
+    means = get(drv or {}, "tables", "blanked_mean_f1", "drive")
+    if means:
+        rows.append(["city drive (SUMO on the Helsinki OpenStreetMap map)"]
+                    + [num(means.get(k)) for k in ("vo", "no_vo", "last_observed_warped")]
+                    + [THESIS_FIG_5_17["mean"], f"`{command_of(drv)}`"])
+    return ("Mean F1 over the blanked steps (inputs withheld), from each row's "
+            "`results/<experiment>/quick/metrics.json`. Simulated and driven data stand in for the "
+            "thesis's own; detail and spreads in docs/chapter5.md.\n\n"
+            + table(["data", "warped (VO)", "unwarped (no VO)", "last_observed_warped", "thesis",
+                     "command"], rows))
+
+
 def _drive_binned(name: str, unit: str) -> str:
     path = "results/drive/quick/metrics.json"
 
@@ -669,6 +702,7 @@ def benchmark_dynconv() -> str:
 
 
 TABLES: dict[str, Callable[[], str]] = {
+    "chapter5": chapter5,
     "moving_sensor": moving_sensor,
     "recorded": recorded,
     "recorded_horizon": recorded_horizon,

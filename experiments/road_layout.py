@@ -35,6 +35,7 @@ from dtrack import filter as dt
 from dtrack import metrics
 from dtrack.configs import CONTEXT_NAMES, with_features
 from experiments import figures, results, tracking
+from sims import datasets
 from sims import road_layouts as rl
 
 EXPERIMENT = "road_layout"
@@ -201,12 +202,12 @@ def tracker_config(cfg: Config, name: str, lay: Layouts) -> dt.TrackerConfig:
 
 def make_datasets(cfg: Config, lay: Layouts, chunk: int = 32) -> dict[str, dict]:
     """train / val / train_eval sequences on the training layouts (consecutive, disjoint keys)
-    and test sequences on the test layouts, as compact host arrays (`tracking.materialise`
+    and test sequences on the test layouts, as compact host arrays (`datasets.materialise`
     always runs the simulator on `chunk` sequences, so it compiles once)."""
 
     def split(name, n):
         keys, ids = lay.dataset(cfg.data_seed, name, n)
-        return tracking.materialise(lay.sample, keys, np.asarray(ids), chunk=chunk)
+        return datasets.materialise(lay.sample, keys, np.asarray(ids), chunk=chunk)
 
     c = lay.counts
     fit = split("train", c["train"] + c["val"] + c["train_eval"])

@@ -1,39 +1,19 @@
-"""Scene semantics by inductive transfer (thesis 4.3 and 5.5): small decoders on the hidden state of
-trackers pre-trained for tracking, trained on a small labelled subset with the tracker frozen.
-Reproduces Table 4.1 (per-class and global IoU of a 7x7 softmax head on GRU3DilConvBias_48,
-GRU3DilConv_48, GRU3DilConvBias_16, and on GRU3DilConvBias_48 with no pre-training: the same head
-on the untrained, randomly initialised tracker, errors reaching only the head as in thesis 4.3.4),
-one row beyond the thesis (the whole GRU3DilConvBias_48 trained end to end on the labels from the
-same initialisation, the thesis's future-work question of semantic errors back-propagated through
-the hidden state and time; `--no-end-to-end` skips it),
-the binary static/dynamic F1 of 4.3.5, Fig 4.14 (row- and column-normalised confusion matrices),
-Fig 4.12 (a coloured example sequence) and Fig 5.27 (two-layer static/dynamic decoder on the
-frozen GRU3_VO tracker of the moving-sensor Dataset 2: F1 mean +-1 std over the 20 steps).
+"""Scene semantics by inductive transfer (thesis 4.3 and 5.5): small decoders on the hidden state
+of frozen trackers pre-trained for tracking, trained on a small labelled subset. Reproduces Table
+4.1 (per-class and global IoU of a 7x7 softmax head on GRU3DilConvBias_48, GRU3DilConv_48,
+GRU3DilConvBias_16, and on the untrained GRU3DilConvBias_48: no pre-training), the binary
+static/dynamic F1 of 4.3.5, Figs 4.12 and 4.14, and Fig 5.27 (two-layer static/dynamic decoder on
+the moving-sensor Dataset 2 GRU3_VO); beyond the thesis, GRU3DilConvBias_48 trained end to end on
+the labels (`--no-end-to-end` skips it).
 
-    python -m experiments.semantics             # 'quick' (about 15 min on one core, after
-                                                #  python -m experiments.static_intersection)
+    python -m experiments.semantics             # 'quick'
     python -m experiments.semantics smoke       # seconds; used by the tests
-    python -m experiments.semantics paper
 
-The trackers are restored from the checkpoints of `experiments.static_intersection` (preset
-`--trackers`) and `experiments.moving_sensor` (preset `--ms-preset`), and trained there first if
-they are missing. `quick` therefore works on the quick junction grid (50 x 50 cells of 0.4 m, not
-the thesis's 100 x 100 of 0.2 m) with the thesis's label budget: 1000 labelled training scans
-(50 sequences x 20 frames) and 400 test scans (20 x 20).
-
-The labelled training and validation scans are each one continuous recording (consecutive
-sequences of one scene, `static_intersection.recording`), because the thesis hand-labelled a
-stretch of its log: "the 3 minute long labelled dataset" (4.3.4; 1000 scans are 2 min at 8 Hz).
-Such a stretch holds far fewer distinct agents than 1000 scans drawn from independent scenes,
-which is the regime where a representation learned from the whole unlabelled log should help
-most. The test scans stay independent test sequences, the more varied measure.
-`--no-label-recording` draws the labelled scans from independent sequences instead.
-
-Labels: the junction's per-cell classes on the observed occupied cells (static obstacle = the
-thesis's "background", pedestrian, cyclist, vehicle); a return whose cell holds no labelled object
-(a boundary cell, see sims.intersection) is left out. Binary: moving agents are DYNAMIC, everything
-else, temporarily stopped agents included, STATIC. Writes results/semantics/<preset>/metrics.json
-(docs/results_format.md: table `iou`, curve `dataset2/GRU3_VO_semantic`) and the figures beside it.
+The trackers are the bundles that `experiments.static_intersection` (preset `--trackers`) and
+`experiments.moving_sensor` (`--ms-preset`) write; where one is missing, that experiment's command
+trains it first (`--train-only`, a subprocess). Sequences are rebuilt from the data spec each
+bundle records (`sims.datasets`). Labels: the junction's per-cell classes on observed occupied
+cells (docs/chapter4.md). Writes results/semantics/<preset>/metrics.json and figures beside it.
 """
 from __future__ import annotations
 
@@ -47,12 +27,12 @@ from dataclasses import dataclass
 import jax
 import numpy as np
 
+from dtrack import bundle, metrics, semantic
 from dtrack import filter as dt
-from dtrack import metrics, semantic
 from dtrack.bundle import config_to_json
 from dtrack.train import padded_chunks, sequence_batch
-from experiments import figures, moving_sensor, results, tracking
-from experiments import static_intersection as si_exp
+from experiments import figures, results, tracking
+from sims import datasets
 
 EXPERIMENT = "semantics"
 PRETRAINED = ("GRU3DilConvBias_48", "GRU3DilConv_48", "GRU3DilConvBias_16")
@@ -60,21 +40,24 @@ SCRATCH = "GRU3DilConvBias_48"  # model of the no-pre-training and end-to-end ro
 NO_PRETRAINING = f"{SCRATCH}_no_pretraining"  # Table 4.1d: head on the frozen random tracker
 END_TO_END = f"{SCRATCH}_end_to_end"  # beyond the thesis: the whole network trained on labels
 BINARY = ("GRU3DilConvBias_48", "GRU3DilConv_48")  # thesis 4.3.5
+MS_TRACKER = "dataset2_GRU3_VO"  # 5.5: the moving-sensor Dataset 2 tracker's bundle
 CLASS_COLOURS = ["#7f7f7f", "#2ca02c", "#ff7f0e", "#1f77b4"]  # background, ped., cyc., vehicle
 
 
 @dataclass(frozen=True)
 class Config(tracking.OptimiserFields):
     """The optimiser fields train every head (the no-pre-training network too); `ms_steps` and
-    `ms_batch_size` replace two of them for the 5.5 decoder. Trackers are read from the
-    checkpoints of their own experiments under `ckpt_root`."""
+    `ms_batch_size` replace two of them for the 5.5 decoder. Trackers are the bundles their own
+    experiments write under `ckpt_root` (`tracking.bundle_dir`)."""
 
     preset: str = "quick"
     """Name of the preset; results go to <out>/semantics/<preset>/."""
     trackers: str = "quick"
-    """experiments.static_intersection preset whose trained trackers are used."""
+    """experiments.static_intersection preset whose trained trackers' bundles are read (that
+    command trains them first where a bundle is missing)."""
     ms_preset: str = "quick"
-    """experiments.moving_sensor preset whose Dataset 2 GRU3_VO tracker is used (5.5)."""
+    """experiments.moving_sensor preset whose Dataset 2 GRU3_VO bundle is read (5.5; trained
+    first where missing)."""
     n_label_train: int = 50
     """Labelled training sequences, from the tracker's training split (scans = x seq_len)."""
     n_label_val: int = 16
@@ -136,32 +119,13 @@ class Config(tracking.OptimiserFields):
         tracking.require_examples("--n-label-train", self.n_label_train, self.batch_size)
         tracking.require_examples("--ms-n-train", self.ms_n_train, self.ms_batch_size,
                                   "--ms-batch-size")
-        for flag, name, presets in (("--trackers", self.trackers, si_exp.PRESETS),
-                                    ("--ms-preset", self.ms_preset, moving_sensor.PRESETS)):
-            if name not in presets:
-                raise ValueError(f"{flag} must be one of {sorted(presets)}, got {name!r}")
-        si, ms = si_exp.PRESETS[self.trackers][1], moving_sensor.PRESETS[self.ms_preset][1]
-        limits = (("n_label_train", si.n_train), ("n_label_val", si.n_val),
-                  ("n_label_test", si.n_test), ("ms_n_train", ms.n_train),
-                  ("ms_n_val", ms.n_val), ("ms_n_test", ms.n_test))
-        for name, limit in limits:
-            if getattr(self, name) > limit:
-                raise ValueError(f"--{name.replace('_', '-')} must be <= {limit} (the split of "
-                                 f"the tracker presets), got {getattr(self, name)}")
+        for flag, name in (("--trackers", self.trackers), ("--ms-preset", self.ms_preset)):
+            if not name or "/" in name:
+                raise ValueError(f"{flag} must name a preset, got {name!r}")
 
     @property
     def out_dir(self) -> pathlib.Path:
         return pathlib.Path(self.out) / EXPERIMENT / self.preset
-
-    @property
-    def si(self) -> si_exp.Config:
-        return dataclasses.replace(si_exp.PRESETS[self.trackers][1], out=self.out,
-                                   ckpt_root=self.ckpt_root, progress=self.progress)
-
-    @property
-    def ms(self) -> moving_sensor.Config:
-        return dataclasses.replace(moving_sensor.PRESETS[self.ms_preset][1], out=self.out,
-                                   ckpt_root=self.ckpt_root, progress=self.progress)
 
 
 PRESETS = {
@@ -173,7 +137,8 @@ PRESETS = {
                      n_label_val=2, n_label_test=2, steps=3, eval_every=2, ckpt_every=2,
                      ms_n_train=4, ms_n_val=2, ms_n_test=3, ms_steps=3, ms_batch_size=2,
                      progress=False)),
-    "quick": ("Default, ~15 min on one CPU core: quick trackers, 1000 / 400 labelled scans, "
+    "quick": ("Default: the static_intersection and moving_sensor `quick` trackers "
+              "(trained first where their bundles are missing), 1000 / 400 labelled scans, "
               "Adam; --no-end-to-end --untrained-seeds 1 saves about 5 min.",
               Config(preset="quick")),
     "paper": ("Thesis scale: 1000 / 400 labelled scans of 40 frames, Adagrad 0.01, batch 1; 5.5 "
@@ -217,28 +182,63 @@ def predict_all(tcfg, head, params, split: dict, shown, chunk: int = 4) -> dict[
 
 
 # ----------------------------------------------------------------------------- chapter 4.3
-@functools.lru_cache(maxsize=None)
-def pretrained_tracker(si_cfg: si_exp.Config, name: str) -> tuple[dt.TrackerConfig, dict]:
-    """The static_intersection tracker `name` (restored, or trained if absent), once per run."""
-    tcfg, params, _ = si_exp.trained_tracker(si_cfg, name)
-    return tcfg, params
+@functools.lru_cache(maxsize=4)
+def junction_trackers(cfg: Config) -> dict[str, bundle.Bundle]:
+    """The static_intersection bundles of PRETRAINED (trained first if missing), once per run;
+    they must share one data spec and input schedule."""
+    found = tracking.trained_bundles("static_intersection", cfg.trackers, PRETRAINED,
+                                     ("--models", *PRETRAINED), ckpt_root=cfg.ckpt_root,
+                                     out=cfg.out, progress=cfg.progress, flag="--trackers")
+    first = found[PRETRAINED[0]].provenance
+    for name, b in found.items():
+        for key in ("data", "shown"):
+            if b.provenance.get(key) != first.get(key):
+                raise ValueError(f"bundles {PRETRAINED[0]} and {name} of static_intersection "
+                                 f"{cfg.trackers} differ in provenance {key!r}; retrain them")
+    return found
+
+
+def _check_limits(spec: dict, limits: tuple[tuple[str, str, int], ...], source: str) -> None:
+    """Labelled subsets must fit the splits the trackers' data spec holds."""
+    for flag, split, n in limits:
+        if n > spec["sizes"][split]:
+            raise ValueError(f"{flag} must be <= {spec['sizes'][split]} (the {split} split of "
+                             f"{source}), got {n}")
+
+
+def junction(cfg: Config) -> tuple[dict, np.ndarray]:
+    """`(data spec, input schedule (T,) bool)` of the junction trackers' training data."""
+    prov = junction_trackers(cfg)[PRETRAINED[0]].provenance
+    spec = prov["data"]
+    limits = (("--n-label-test", "test", cfg.n_label_test),)
+    if not cfg.label_recording:
+        limits += (("--n-label-train", "train", cfg.n_label_train),
+                   ("--n-label-val", "val", cfg.n_label_val))
+    _check_limits(spec, limits, f"static_intersection {cfg.trackers}")
+    return spec, np.asarray(prov["shown"], bool)
+
+
+@functools.lru_cache(maxsize=2)
+def junction_dataset(cfg: Config) -> dict[str, dict]:
+    """The trackers' train / val / test sequences, rebuilt from their data spec."""
+    return datasets.from_spec(junction(cfg)[0])
 
 
 @functools.lru_cache(maxsize=4)
-def labelled_recording(si_cfg: si_exp.Config, split: str, n: int) -> dict[str, np.ndarray]:
-    """`si_exp.recording`, once per run (Table 4.1 and the binary heads share it)."""
-    return si_exp.recording(si_cfg, split, n)
+def labelled_recording(cfg: Config, split: str, n: int) -> dict[str, np.ndarray]:
+    """`sims.datasets.recording_from_spec` of the trackers' data, once per run (Table 4.1 and
+    the binary heads share it)."""
+    return datasets.recording_from_spec(junction(cfg)[0], split, n)
 
 
 def junction_splits(cfg: Config, binary: bool) -> dict[str, dict]:
-    data = si_exp.make_datasets(cfg.si)
     sizes = {"train": cfg.n_label_train, "val": cfg.n_label_val, "test": cfg.n_label_test}
     splits = {}
     for split, n in sizes.items():
         if cfg.label_recording and split != "test":
-            d = labelled_recording(cfg.si, split, n)
+            d = labelled_recording(cfg, split, n)
         else:
-            d = subset(data[split], n)
+            d = subset(junction_dataset(cfg)[split], n)
         labels, labelled = semantic.class_labels(d["classes"], d["occupancy"])
         if binary:
             labels = d["dynamic"].astype(np.int32)
@@ -304,7 +304,8 @@ def table_4_1(cfg: Config, shown) -> tuple[dict, dict, dict, dict]:
     head = semantic.multiclass_head()
     iou, confusion, preds, training = {}, {}, {}, {}
     for row, model, pretrained, frozen, seed in table_rows(cfg):
-        tcfg, tracker = pretrained_tracker(cfg.si, model)
+        found = junction_trackers(cfg)[model]
+        tcfg, tracker = found.cfg, found.params
         if not pretrained:
             tracker = dt.init_params(jax.random.key(seed), tcfg)
         params, training[row] = fit_head(cfg, row, tcfg, tracker, head, splits, shown,
@@ -324,7 +325,8 @@ def binary_f1(cfg: Config, shown) -> tuple[dict, dict, dict]:
     head = semantic.binary_head()
     scores, preds, training = {}, {}, {}
     for model in BINARY:
-        tcfg, tracker = pretrained_tracker(cfg.si, model)
+        found = junction_trackers(cfg)[model]
+        tcfg, tracker = found.cfg, found.params
         params, training[model] = fit_head(cfg, f"{model}_binary", tcfg, tracker, head, splits,
                                            shown)
         preds[model] = predict_all(tcfg, head, params, splits["test"], shown)
@@ -338,19 +340,24 @@ def binary_f1(cfg: Config, shown) -> tuple[dict, dict, dict]:
 def moving_sensor_semantics(cfg: Config) -> tuple[np.ndarray, dict]:
     """Fig 5.27: the two-layer decoder on the frozen Dataset 2 GRU3_VO tracker; per-frame F1
     `(N, T)` of DYNAMIC on visible, predicted-occupied test cells."""
-    ms = cfg.ms
-    data = moving_sensor.make_datasets(ms, 2)
-    tcfg = moving_sensor.tracker_config(ms, "GRU3_VO", 2)
-    tracker, _ = moving_sensor.train_model(ms, 2, "GRU3_VO", data)
+    found = tracking.trained_bundles("moving_sensor", cfg.ms_preset, (MS_TRACKER,),
+                                     ("--datasets", "2", "--models", "GRU3_VO"),
+                                     ckpt_root=cfg.ckpt_root, out=cfg.out,
+                                     progress=cfg.progress, flag="--ms-preset")[MS_TRACKER]
+    spec, shown = found.provenance["data"], np.asarray(found.provenance["shown"], bool)
+    _check_limits(spec, (("--ms-n-train", "train", cfg.ms_n_train),
+                         ("--ms-n-val", "val", cfg.ms_n_val),
+                         ("--ms-n-test", "test", cfg.ms_n_test)), f"moving_sensor {cfg.ms_preset}")
+    data, tcfg, tracker = datasets.from_spec(spec), found.cfg, found.params
     sizes = {"train": cfg.ms_n_train, "val": cfg.ms_n_val, "test": cfg.ms_n_test}
     splits = {s: {**subset(data[s], n), "labels": data[s]["dynamic"][:n].astype(np.int32)}
               for s, n in sizes.items()}
     head = semantic.decoder_head()
     params, summary = fit_head(cfg, "dataset2_GRU3_VO_decoder", tcfg, tracker, head, splits,
-                               ms.shown_mask, steps=cfg.ms_steps, batch_size=cfg.ms_batch_size)
-    pred = predict_all(tcfg, head, params, splits["test"], ms.shown_mask)
+                               shown, steps=cfg.ms_steps, batch_size=cfg.ms_batch_size)
+    pred = predict_all(tcfg, head, params, splits["test"], shown)
     f1 = semantic.dynamic_scores(pred["probs"], splits["test"]["labels"], pred["mask"]).f1
-    return np.asarray(f1), {**summary, "shown": ms.shown_mask}
+    return np.asarray(f1), {**summary, "shown": shown, "grid": (tcfg.grid_shape, tcfg.cell_size)}
 
 
 # ----------------------------------------------------------------------------- main
@@ -358,11 +365,12 @@ def main(cfg: Config) -> dict:
     t0 = time.perf_counter()
     out = cfg.out_dir
     out.mkdir(parents=True, exist_ok=True)
-    shown = cfg.si.shown_mask
+    spec, shown = junction(cfg)
     iou, confusion, preds, training = table_4_1(cfg, shown)
     binary, binary_preds, training["binary"] = binary_f1(cfg, shown)
     f1, summary = moving_sensor_semantics(cfg)
     ms_shown = summary.pop("shown")
+    (ms_h, ms_w), ms_cell = summary.pop("grid")
     training["dataset2/GRU3_VO_semantic"] = summary
     mean, std = metrics.f1_curve(f1)
     curves = {"dataset2/GRU3_VO_semantic": results.curve(mean, std, ~ms_shown)}
@@ -388,15 +396,16 @@ def main(cfg: Config) -> dict:
                   "shown_mean_f1": float(f1[:, ms_shown].mean())}}}
     _figures(cfg, out, confusion, preds, binary_preds, curves, shown)
     runtime = time.perf_counter() - t0
+    size = spec["config"]["grid_size"]
     path = results.write_metrics(
         out, experiment=EXPERIMENT, preset=cfg.preset,
-        seeds=[cfg.si.data_seed, 0, *cfg.untrained_seeds],
+        seeds=[spec["seed"], 0, *cfg.untrained_seeds],
         runtime_s=runtime, curves=curves, tables=tables, config=cfg,
         extra={"training": training,
-               "grid": f"junction {cfg.si.grid_size} x {cfg.si.grid_size} cells of "
-                       f"{cfg.si.cell_size} m; moving sensor 45 x 45 of 1 m",
-               "labelled_scans": {"train": cfg.n_label_train * cfg.si.seq_len,
-                                  "test": cfg.n_label_test * cfg.si.seq_len},
+               "grid": f"junction {size} x {size} cells of {spec['config']['cell_size']} m; "
+                       f"moving sensor {ms_h} x {ms_w} of {ms_cell:g} m",
+               "labelled_scans": {"train": cfg.n_label_train * len(shown),
+                                  "test": cfg.n_label_test * len(shown)},
                "iou_convention": "confusion pooled over every test frame (shown and blanked) on "
                                  "visible occupied labelled cells; global = pooled TP / "
                                  "(TP + FP + FN) over classes",

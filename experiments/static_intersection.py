@@ -37,6 +37,7 @@ import numpy as np
 from dtrack import baselines, metrics
 from dtrack import filter as dt
 from experiments import figures, results, tracking
+from sims import datasets
 from sims import intersection as si
 
 EXPERIMENT = "static_intersection"
@@ -99,6 +100,10 @@ class Config(tracking.TrainingFields):
     """Simulate `sims.intersection.IntersectionParams.ideal()`: one size and speed range per
     class and an ideal laser (the junction before per-agent sizes, runners, slow cyclists and
     laser artefacts; `long` keeps it, the setting its results were trained on)."""
+    train_only: bool = False
+    """Train `models` (or restore them), write their bundles and stop: no evaluation, no
+    metrics. Bundles go to <ckpt_root>/static_intersection/<preset>/bundles/<model> (always
+    written; the semantics study reads them)."""
 
     def __post_init__(self):
         super().__post_init__()
@@ -160,6 +165,10 @@ class Config(tracking.TrainingFields):
                                      seq_len=self.seq_len)
 
     @property
+    def split_sizes(self) -> dict[str, int]:
+        return {"train": self.n_train, "val": self.n_val, "test": self.n_test}
+
+    @property
     def sim_params(self) -> si.IntersectionParams:
         return si.IntersectionParams.ideal() if self.ideal_junction else si.IntersectionParams()
 
@@ -194,37 +203,15 @@ PRESETS = {
 
 
 # ----------------------------------------------------------------------------- data
-def _materialise(cfg: Config, keys: jax.Array, chunk: int) -> dict[str, np.ndarray]:
-    """Compact host arrays of the junction's sequences of `keys`."""
-    return tracking.materialise(lambda k: si.sample_batch(k, cfg.sim, cfg.sim_params), keys,
-                                chunk=chunk)
-
-
 @functools.lru_cache(maxsize=2)
 def make_datasets(cfg: Config) -> dict[str, dict]:
     """Train / val / test splits of the junction (cached per config)."""
-    chunk = min(32, max(cfg.n_train, cfg.n_val, cfg.n_test))
-    return {split: _materialise(cfg, si.dataset_keys(cfg.data_seed, split, n), chunk)
-            for split, n in (("train", cfg.n_train), ("val", cfg.n_val), ("test", cfg.n_test))}
+    return datasets.junction_splits(cfg.sim, cfg.sim_params, cfg.data_seed, cfg.split_sizes)
 
 
-def recording(cfg: Config, split: str, n_sequences: int) -> dict[str, np.ndarray]:
-    """One continuous recording of `split`, `n_sequences * cfg.seq_len` frames of the same traffic
-    (one burn-in, then no reset), cut into `n_sequences` consecutive sequences of `cfg.seq_len`
-    frames: arrays `(n_sequences, seq_len, ...)` like `make_datasets`'.
-
-    This is what a hand-labelled subset of a real log is (thesis 4.3.4: "the 3 minute long
-    labelled dataset"): a few minutes of one scene, whose agents reappear across its sequences,
-    not `n_sequences` independent scenes. Its simulator key is the first of `split` that
-    `make_datasets` does not use (index `n_<split>`), so the recording is none of the tracker's
-    sequences but follows the same distribution."""
-    n_split = {"train": cfg.n_train, "val": cfg.n_val, "test": cfg.n_test}[split]
-    if n_sequences < 1:
-        raise ValueError(f"n_sequences must be >= 1, got {n_sequences}")
-    key = si.dataset_keys(cfg.data_seed, split, n_split + 1)[n_split:]
-    long = dataclasses.replace(cfg, seq_len=n_sequences * cfg.seq_len)
-    data = _materialise(long, key, chunk=1)
-    return {k: v.reshape(n_sequences, cfg.seq_len, *v.shape[2:]) for k, v in data.items()}
+def data_spec(cfg: Config) -> dict:
+    """`sims.datasets` description of `make_datasets(cfg)` (recorded in the trackers' bundles)."""
+    return datasets.junction_spec(cfg.sim, cfg.sim_params, cfg.data_seed, cfg.split_sizes)
 
 
 def base_rate(data: dict) -> float:
@@ -249,6 +236,15 @@ def trained_tracker(cfg: Config, name: str) -> tuple[dt.TrackerConfig, dict, lis
     params, runs = tracking.train_and_select(cfg.model_config(name), tcfg, data, cfg.shown_mask,
                                              _ckpt_base(cfg, name))
     return tcfg, params, runs
+
+
+def save_bundle(cfg: Config, name: str, tcfg: dt.TrackerConfig, params: dict,
+                runs: list[dict]) -> pathlib.Path:
+    """Bundle of trained tracker `name` with its data spec (`tracking.bundle_dir`)."""
+    return tracking.save_tracker_bundle(
+        tracking.bundle_dir(cfg.ckpt_root, EXPERIMENT, cfg.preset) / name, tcfg, params, runs,
+        step_period=cfg.sim_params.dt, experiment=EXPERIMENT, preset=cfg.preset,
+        data=data_spec(cfg), shown=cfg.shown_mask, command=results.command_line())
 
 
 def _train_only(cfg: Config, name: str) -> None:
@@ -313,8 +309,12 @@ def main(cfg: Config) -> dict:
     training, trained = {}, {}
     order = sorted(cfg.models, key=lambda m: m not in RNNS)  # the longest runs first
     tracking.run_parallel(_train_only, [(cfg, name) for name in order], cfg.jobs)
+    if cfg.train_only:
+        return {"bundles": [str(save_bundle(cfg, name, *trained_tracker(cfg, name)))
+                            for name in cfg.models]}
     for name in cfg.models:
         tcfg, params, runs = trained_tracker(cfg, name)
+        save_bundle(cfg, name, tcfg, params, runs)
         trained[name] = (tcfg, params)
         probs[name] = tracking.predict_probs(tcfg, params, test, cfg.shown_mask)
         f1s[name] = tracking.f1_per_frame(probs[name], test)

@@ -11,6 +11,8 @@ from __future__ import annotations
 import hashlib
 import os
 import pathlib
+import subprocess
+import sys
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -20,12 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from dtrack import filter as dt
-from dtrack import baselines, metrics, train
-from dtrack.train import padded_chunks, sequence_batch
+from dtrack import baselines, bundle, metrics, train
+from dtrack.train import sequence_batch
 from dtrack.bundle import config_to_json
-
-UINT8_FIELDS = ("visibility", "occupancy", "unoccluded", "dynamic", "layout")
-INT8_FIELDS = ("classes",)  # per-cell class codes of a simulator
 
 
 @dataclass(frozen=True)
@@ -208,25 +207,6 @@ class TrainingFields(OptimiserFields):
         return self.optimiser_config(seed=self.init_seed + run)
 
 
-def materialise(sample: Callable[..., object], *inputs: np.ndarray,
-                chunk: int = 64) -> dict[str, np.ndarray]:
-    """Run a vmapped simulator `sample(*inputs) -> Sequence` over `inputs` (arrays of one
-    leading length N: the keys, and the layout ids where the simulator takes them) in chunks of
-    exactly `chunk` rows (the last padded, so the simulator compiles once) and keep the grids as
-    uint8 (class maps int8) host arrays. Each sequence depends on its own row only, so the
-    padding changes no value."""
-    parts: dict[str, list] = {}
-    for idx, real in padded_chunks(np.shape(inputs[0])[0], chunk):
-        seq = sample(*(x[idx] for x in inputs))
-        for name in (*UINT8_FIELDS, *INT8_FIELDS, "ego", "poses", "layout_id"):
-            if hasattr(seq, name):
-                value = np.asarray(getattr(seq, name))[:real]
-                if name in UINT8_FIELDS or name in INT8_FIELDS:
-                    value = value.astype(np.uint8 if name in UINT8_FIELDS else np.int8)
-                parts.setdefault(name, []).append(value)
-    return {k: np.concatenate(v) for k, v in parts.items()}
-
-
 def observations(data: dict, shown: np.ndarray) -> np.ndarray:
     """Tracker inputs `(N, T, H, W, 2)` float32 of a dataset, all zeros where the input is
     blanked (`shown (T,)` False), as the baselines take them."""
@@ -327,6 +307,60 @@ def train_and_select(cfg, tcfg: dt.TrackerConfig, data: dict, shown: np.ndarray,
         if best is None or (fit.best_val or np.inf) < (best.best_val or np.inf):
             best = fit
     return best.params, summaries
+
+
+def bundle_dir(ckpt_root: str | pathlib.Path, experiment: str, preset: str) -> pathlib.Path:
+    """Where experiment `experiment`'s preset `preset` writes the bundles of its trained trackers
+    (one `dtrack.bundle` folder per model name, beside its checkpoints); studies that reuse a
+    trained tracker (the semantic heads) read it from there."""
+    return pathlib.Path(ckpt_root) / experiment / preset / "bundles"
+
+
+def best_run(runs: list[dict]) -> dict:
+    """The run summary of `train_and_select` with the lowest validation loss (None = worst)."""
+    return min(runs, key=lambda r: np.inf if r["best_val_loss"] is None
+               or r["best_val_loss"] != r["best_val_loss"] else r["best_val_loss"])
+
+
+def save_tracker_bundle(path: pathlib.Path, tcfg: dt.TrackerConfig, params: dict,
+                        runs: list[dict], *, step_period: float, experiment: str, preset: str,
+                        data: dict, shown: np.ndarray, command: str) -> pathlib.Path:
+    """`dtrack.bundle.save` of a simulator-trained tracker; provenance `data` is the
+    `sims.datasets` spec of its training data and `shown` its input schedule, so a later study
+    rebuilds the same sequences from the bundle alone."""
+    best = best_run(runs)
+    return bundle.save(path, tcfg, jax.device_get(params), step_period=step_period,
+                       provenance={"experiment": experiment, "preset": preset,
+                                   "command": command, "data": data,
+                                   "shown": [bool(v) for v in np.asarray(shown)],
+                                   "steps_run": best["steps_run"],
+                                   "best_step": best["best_step"],
+                                   "best_val_loss": best["best_val_loss"]})
+
+
+def trained_bundles(experiment: str, preset: str, names: tuple[str, ...], args: tuple[str, ...],
+                    *, ckpt_root: str, out: str, progress: bool,
+                    flag: str = "preset") -> dict[str, bundle.Bundle]:
+    """The bundles `names` of `experiment`'s preset `preset` under `ckpt_root`. If any is
+    missing, the experiment's own command trains them first, in a subprocess:
+    `python -m experiments.<experiment> <preset> --train-only <args>`, where `args` selects
+    the models (it restores whatever checkpoints it finds). One study's command so runs both
+    stages without importing the other experiment. `flag` names the caller's option that chose
+    `preset`, for the error raised when that command fails (an unknown preset, say)."""
+    folder = bundle_dir(ckpt_root, experiment, preset)
+    if any(not (folder / n / "bundle.json").is_file() for n in names):
+        cmd = [sys.executable, "-m", f"experiments.{experiment}", preset, "--train-only",
+               *args, "--ckpt-root", str(ckpt_root), "--out", str(out),
+               "--progress" if progress else "--no-progress"]
+        print(f"training trackers first: python {' '.join(cmd[1:])}", flush=True)
+        done = subprocess.run(cmd)
+        if done.returncode != 0:
+            raise RuntimeError(f"{flag} {preset!r}: python {' '.join(cmd[1:])} failed with exit "
+                               f"status {done.returncode} (its message is printed above)")
+        absent = [n for n in names if not (folder / n / "bundle.json").is_file()]
+        if absent:
+            raise RuntimeError(f"python {' '.join(cmd[1:])} wrote no bundle {absent} in {folder}")
+    return {n: bundle.load(folder / n) for n in names}
 
 
 def run_parallel(fn: Callable, tasks: list[tuple], jobs: int) -> list:

@@ -4,6 +4,7 @@ import json
 import numpy as np
 import pytest
 
+from dtrack import bundle
 from experiments import moving_sensor, results, tracking
 
 
@@ -37,6 +38,16 @@ def test_moving_sensor_smoke_writes_spec_results(tmp_path, smoke_ckpt_root):
     pngs = sorted(p.name for p in (tmp_path / "r/moving_sensor/smoke").glob("*.png"))
     assert pngs == ["f1_dataset1.png", "f1_dataset2.png", "sequence_dataset1_0.png",
                     "sequence_dataset2_0.png"]
+    # One bundle per trained tracker, with the data spec and schedule it trained on.
+    folder = tracking.bundle_dir(smoke_ckpt_root, "moving_sensor", "smoke")
+    assert sorted(p.name for p in folder.iterdir()) == [
+        f"dataset{d}_{m}" for d in (1, 2) for m in ("GRU3_VO", "GRU3_no_VO")]
+    found = bundle.load(folder / "dataset2_GRU3_VO")
+    assert found.cfg == moving_sensor.tracker_config(cfg, "GRU3_VO", 2)
+    assert found.provenance["data"] == moving_sensor.data_spec(cfg, 2)
+    assert found.provenance["shown"] == [t < cfg.shown for t in range(cfg.seq_len)]
+    assert found.provenance["steps_run"] == record["training"]["dataset2/GRU3_VO"]["runs"][0][
+        "steps_run"]
 
 
 def test_non_finite_values_are_written_as_json_null(tmp_path):
@@ -88,22 +99,3 @@ def test_cli_enables_the_compilation_cache_and_importing_the_libraries_does_not(
     assert outs[1] == ["None", "None"]
 
 
-def test_materialise_pads_chunks_to_one_shape_and_keeps_values():
-    """The simulator always sees `chunk` keys (one compilation); padding changes no sequence."""
-    import types
-
-    seen = []
-
-    def sample(keys):
-        seen.append(keys.shape)
-        grid = (keys[:, :, None, None] % 2).astype(np.float32) * np.ones((1, 3, 4, 4))
-        return types.SimpleNamespace(visibility=grid, occupancy=1 - grid,
-                                     classes=keys[:, :, None, None] % 5 * np.ones((1, 3, 4, 4)))
-
-    keys = np.arange(7 * 3).reshape(7, 3)
-    data = tracking.materialise(sample, keys, chunk=3)
-    assert seen == [(3, 3)] * 3
-    whole = sample(keys)
-    assert data["visibility"].dtype == np.uint8 and data["classes"].dtype == np.int8
-    assert np.array_equal(data["visibility"], whole.visibility)
-    assert np.array_equal(data["classes"], whole.classes)

@@ -27,7 +27,7 @@ def test_report_tables_are_all_used_and_known():
     used = {m.group(2) for p in PAGES for m in report.MARKER.finditer(p.read_text())}
     assert used <= set(report.TABLES)
     readme = {m.group(2) for m in report.MARKER.finditer(README.read_text())}
-    assert {"localisation", "semantics", "moving_sensor", "road_layout"} <= readme
+    assert {"localisation", "semantics", "chapter5", "road_layout"} <= readme
 
 
 def test_report_check_names_a_stale_table(tmp_path):

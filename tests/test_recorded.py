@@ -4,7 +4,6 @@ predictions, and a replay that writes what it says."""
 import dataclasses
 import json
 
-import jax
 import numpy as np
 import pytest
 

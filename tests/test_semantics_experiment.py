@@ -2,12 +2,13 @@
 the binary F1, the 5.5 curve in the docs/results_format.md format, and CLI validation."""
 import dataclasses
 import json
+import pathlib
 import re
 
 import numpy as np
 import pytest
 
-from experiments import results, semantics
+from experiments import moving_sensor, reproduce, results, semantics
 
 ROWS = ("GRU3DilConvBias_48", "GRU3DilConv_48", "GRU3DilConvBias_16",
         "GRU3DilConvBias_48_no_pretraining", "GRU3DilConvBias_48_no_pretraining_seed2",
@@ -54,8 +55,11 @@ def test_smoke_writes_spec_results(smoke):
     assert gain["GRU3DilConvBias_48_minus_no_pretraining_seed_mean"] == pytest.approx(
         iou["GRU3DilConvBias_48"]["global"] - np.mean(both))
     assert record["seeds"] == [0, 0, 1, 2]
+    reference = json.loads((pathlib.Path(__file__).parent / "smoke_reference"
+                            / "semantics.json").read_text())
+    assert reproduce.compare(reference, record) == []  # every value, within reproduce's tolerances
     curve = record["curves"]["dataset2/GRU3_VO_semantic"]
-    ms = cfg.ms
+    ms = moving_sensor.PRESETS[cfg.ms_preset][1]
     assert len(curve["f1_mean"]) == len(curve["f1_std"]) == ms.seq_len
     assert curve["blanked"] == [t >= ms.shown for t in range(ms.seq_len)]
     assert all(v is not None and 0.0 <= v <= 1.0 for v in curve["f1_mean"])
@@ -85,8 +89,7 @@ def test_no_pretraining_row_is_the_frozen_random_tracker():
 
 @pytest.mark.parametrize("args,match", [
     (["smoke", "--steps", "0"], "--steps must be >= 1, got 0"),
-    (["smoke", "--trackers", "nope"], "--trackers must be one of"),
-    (["smoke", "--n-label-train", "999"], "--n-label-train must be <= 6"),
+    (["smoke", "--trackers", "a/b"], "--trackers must name a preset, got 'a/b'"),
     (["smoke", "--untrained-seeds", "1", "1"], "--untrained-seeds must be one or more distinct"),
 ])
 def test_cli_rejects_bad_values(args, match, capsys):
@@ -95,3 +98,22 @@ def test_cli_rejects_bad_values(args, match, capsys):
     assert exit_info.value.code == 2
     err = " ".join(capsys.readouterr().err.replace("│", " ").split())
     assert re.search(match, err), err
+
+
+def test_labelled_subsets_must_fit_the_trackers_splits():
+    spec = {"sizes": {"train": 6, "val": 2, "test": 4}}
+    semantics._check_limits(spec, (("--n-label-test", "test", 4),), "static_intersection smoke")
+    with pytest.raises(ValueError, match=r"--n-label-test must be <= 4 \(the test split of "
+                                         r"static_intersection smoke\), got 9"):
+        semantics._check_limits(spec, (("--n-label-test", "test", 9),),
+                                "static_intersection smoke")
+
+
+def test_an_unknown_tracker_preset_names_the_flag(tmp_path):
+    _, cfg = semantics.PRESETS["smoke"]
+    cfg = dataclasses.replace(cfg, trackers="nope", out=str(tmp_path / "r"),
+                              ckpt_root=str(tmp_path / "c"))
+    with pytest.raises(RuntimeError, match="--trackers 'nope': python -m "
+                                           "experiments.static_intersection nope --train-only"):
+        semantics.junction_trackers(cfg)
+

@@ -5,13 +5,17 @@ import json
 import pathlib
 import re
 
+import jax
 import numpy as np
 import pytest
 
+from dtrack import bundle
 from dtrack import filter as dt
 from experiments import results
 from experiments import reproduce
 from experiments import static_intersection as si_exp
+from experiments import tracking
+from sims import datasets
 
 
 @pytest.fixture(scope="module")
@@ -66,6 +70,18 @@ def test_smoke_figures_and_restore(smoke):
     assert record["training"]["GRU3DilConvBias_16"][0]["steps_run"] == cfg.steps
     assert tcfg.grid_shape == (cfg.grid_size,) * 2
     assert dt.count_params(params) == record["tables"]["params"]["RNN16_encoder"]
+    # Its bundle holds the same tracker and the data spec that rebuilds its sequences.
+    found = bundle.load(tracking.bundle_dir(cfg.ckpt_root, "static_intersection", "smoke")
+                        / "RNN16_encoder")
+    assert found.cfg == tcfg and found.step_period == 0.125
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(found.params),
+                                                    jax.tree_util.tree_leaves(params)))
+    prov = found.provenance
+    assert prov["shown"] == [bool(v) for v in cfg.shown_mask]
+    assert prov["steps_run"] == runs[0]["steps_run"] and prov["preset"] == "smoke"
+    rebuilt, data = datasets.from_spec(prov["data"]), si_exp.make_datasets(cfg)
+    assert {s: len(d["ego"]) for s, d in rebuilt.items()} == cfg.split_sizes
+    assert all(np.array_equal(rebuilt[s][k], data[s][k]) for s in data for k in data[s])
 
 
 def test_horizon_and_schedule():
@@ -131,7 +147,7 @@ def test_recording_is_one_continuous_scene_cut_into_sequences():
     """Consecutive sequences of a recording join like consecutive frames (the same agents one
     step on), unlike independent sequences; the recording is none of the tracker's sequences."""
     _, cfg = si_exp.PRESETS["smoke"]
-    rec = si_exp.recording(cfg, "train", 3)
+    rec = datasets.recording_from_spec(si_exp.data_spec(cfg), "train", 3)
     assert rec["occupancy"].shape == (3, cfg.seq_len, cfg.grid_size, cfg.grid_size)
     assert rec["ego"].shape == (3, cfg.seq_len, 3)
     truth = rec["unoccluded"].astype(bool)
