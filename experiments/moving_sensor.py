@@ -3,7 +3,7 @@ warp of the hidden state (GRU3_VO vs GRU3_no_VO) on Dataset 1 (static objects) a
 (static and dynamic objects). Reproduces Fig 5.12 / 5.15 (right: F1 mean +-1 std per time step,
 inputs blanked after step 10) and Fig 5.13 / 5.16 (qualitative TP/FP/FN sequences).
 
-    python -m experiments.moving_sensor            # 'quick' preset (about 25 min on 2 CPU cores)
+    python -m experiments.moving_sensor            # 'quick' preset (about 23 min on 2 CPU cores)
     python -m experiments.moving_sensor smoke      # seconds; used by the tests
     python -m experiments.moving_sensor paper      # thesis scale (GPU advised)
     python -m experiments.moving_sensor quick --steps 800 --runs 2   # override any field
@@ -98,7 +98,7 @@ PRESETS = {
                      n_examples=1, progress=False)),
     "quick": ("Default, minutes on 2 CPU cores: GRU3 with 8 maps and 5x5 kernels, Adam.",
               Config(preset="quick", n_train=400, n_val=40, n_test=100, features=8, kernel=5,
-                     steps=700, batch_size=4, optimizer="adam", learning_rate=3e-3,
+                     steps=500, batch_size=4, optimizer="adam", learning_rate=3e-3,
                      grad_clip=1.0, eval_every=100, patience=4, ckpt_every=100, jobs=2)),
     "paper": ("Thesis scale: 800/200 sequences, GRU3 16 maps 7x7, Adagrad 0.01, batch 1, "
               "five runs per model.",
