@@ -284,8 +284,8 @@ def predict(cfg: TrackerConfig, head: HeadConfig, params: dict, batch: dict) -> 
 def train_head(key: jax.Array, cfg: TrackerConfig, head: HeadConfig, tracker: dict, make_batch,
                n_train: int, n_val: int, train_cfg: TrainConfig = TrainConfig(), *,
                freeze_tracker: bool = True, weights=None, head_params: dict | None = None,
-               ckpt_dir=None, progress: bool = False, fingerprint: dict | None = None
-               ) -> tuple[dict, FitResult]:
+               ckpt_dir=None, progress: bool = False, fingerprint: dict | None = None,
+               desc: str = "semantic head") -> tuple[dict, FitResult]:
     """Train a semantic head with `dtrack.train.fit` (Adagrad 0.01 by default, as the thesis;
     early stopping on the validation loss).
 
@@ -300,6 +300,7 @@ def train_head(key: jax.Array, cfg: TrackerConfig, head: HeadConfig, tracker: di
         labels); must be None for binary heads (the thesis uses none).
       fingerprint: the run's identity beyond `train_cfg` (data, schedule, models), stored with
         the checkpoints by `dtrack.train.fit`.
+      desc: the progress bar's label (which head, on which tracker).
     Returns:
       `({'head', 'tracker'}, FitResult)`: the best params by validation loss (the tracker
       unchanged when frozen) and the fit result with its `history`.
@@ -318,7 +319,7 @@ def train_head(key: jax.Array, cfg: TrackerConfig, head: HeadConfig, tracker: di
     else:
         init, batches = {"head": hp, "tracker": tracker}, make_batch
     result = fit(init, loss_fn, batches, n_train, n_val, train_cfg, ckpt_dir=ckpt_dir,
-                 progress=progress, fingerprint=fingerprint)
+                 progress=progress, fingerprint=fingerprint, desc=desc)
     return {"tracker": tracker, **result.params}, result
 
 

@@ -6,7 +6,7 @@ static/dynamic F1 of 4.3.5, Figs 4.12 and 4.14, and Fig 5.27 (two-layer static/d
 the moving-sensor Dataset 2 GRU3_VO); beyond the thesis, GRU3DilConvBias_48 trained end to end on
 the labels (`--no-end-to-end` skips it).
 
-    python -m experiments.semantics             # 'quick'
+    python -m experiments.semantics             # 'quick' (about 48 min on 2 CPU cores)
     python -m experiments.semantics smoke       # seconds; used by the tests
 
 The trackers are the bundles that `experiments.static_intersection` (preset `--trackers`) and
@@ -52,9 +52,10 @@ class Config(tracking.OptimiserFields):
 
     preset: str = "quick"
     """Name of the preset; results go to <out>/semantics/<preset>/."""
-    trackers: str = "quick"
+    trackers: str = "transfer"
     """experiments.static_intersection preset whose trained trackers' bundles are read (that
-    command trains them first where a bundle is missing)."""
+    command trains them first where a bundle is missing); `transfer` trains the three Table 4.1
+    models 3x longer than `quick`, since the thesis pre-trains them to convergence."""
     ms_preset: str = "quick"
     """experiments.moving_sensor preset whose Dataset 2 GRU3_VO bundle is read (5.5; trained
     first where missing)."""
@@ -137,7 +138,7 @@ PRESETS = {
                      n_label_val=2, n_label_test=2, steps=3, eval_every=2, ckpt_every=2,
                      ms_n_train=4, ms_n_val=2, ms_n_test=3, ms_steps=3, ms_batch_size=2,
                      progress=False)),
-    "quick": ("Default: the static_intersection and moving_sensor `quick` trackers "
+    "quick": ("Default: the static_intersection `transfer` and moving_sensor `quick` trackers "
               "(trained first where their bundles are missing), 1000 / 400 labelled scans, "
               "Adam; --no-end-to-end --untrained-seeds 1 saves about 5 min.",
               Config(preset="quick")),
@@ -259,7 +260,8 @@ def fit_head(cfg: Config, name: str, tcfg, tracker, head, splits, shown, *, weig
         jax.random.key(0), tcfg, head, tracker, batches(splits, shown, cached),
         len(splits["train"]["ego"]), len(splits["val"]["ego"]), tc, freeze_tracker=frozen,
         weights=weights, ckpt_dir=ckpt, progress=cfg.progress,
-        fingerprint=head_fingerprint(tcfg, head, tracker, splits, shown, frozen, weights))
+        fingerprint=head_fingerprint(tcfg, head, tracker, splits, shown, frozen, weights),
+        desc=f"{name} ({'head' if frozen else 'end to end'}, {tcfg.name})")
     summary = {"best_step": fit.best_step, "best_val_loss": fit.best_val,
                "epochs_to_converge": fit.best_step * tc.batch_size / len(splits["train"]["ego"]),
                "steps_run": fit.steps_run, "stopped_early": fit.stopped_early,

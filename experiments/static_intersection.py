@@ -4,7 +4,7 @@ tracking pipeline, tuned on training sequences only, and the last observed state
 Fig 4.8 (a, b, c: F1 mean +-1 std over the 10 blanked steps = 1.25 s), Fig 4.9 (the output with
 no input: the learned static map) and a TP/FP/FN sequence.
 
-    python -m experiments.static_intersection            # 'quick' (about 45 min on 2 CPU cores)
+    python -m experiments.static_intersection            # 'quick' (about 2 h on 2 CPU cores)
     python -m experiments.static_intersection smoke      # seconds; used by the tests
     python -m experiments.static_intersection paper      # thesis scale (GPU advised)
     python -m experiments.static_intersection converged --models RNN16_encoder GRU3DilConv_16
@@ -54,6 +54,7 @@ PANELS = {  # thesis Fig 4.8
           ("GRU3DilConv_16", "GRU3DilConvBias_16", "GRU3DilConv_48", "GRU3DilConvBias_48")),
 }
 BASELINES = ("model_free_tracker", "last_observed")
+TRANSFER_MODELS = ("GRU3DilConvBias_48", "GRU3DilConv_48", "GRU3DilConvBias_16")  # Table 4.1
 RNNS = tuple(n for n in ARCHITECTURES if any(s.kind == "rnn" for s in dt.build(n).layers))
 """The sigmoid RNNs of Fig 4.8a (original Deep Tracking cells); `Config.rnn_steps` budgets them."""
 
@@ -184,7 +185,7 @@ PRESETS = {
                      shown=4, blanked=4, steps=4, batch_size=2, optimizer="adam",
                      learning_rate=3e-3, eval_every=2, ckpt_every=2, n_tune=2,
                      static_map_steps=3, progress=False, rnn_steps=6)),
-    "quick": ("Default, ~1 h on 2 CPU cores: 50 x 50 cells of 0.4 m (the thesis area "
+    "quick": ("Default, ~2 h on 2 CPU cores: 50 x 50 cells of 0.4 m (the thesis area "
               "at half resolution), one 10/10 period, 300 training sequences, Adam, 200 steps "
               "per GRU and up to 1500 per sigmoid RNN.", _QUICK),
     "converged": ("The quick study trained on until the validation loss has not improved for "
@@ -196,6 +197,12 @@ PRESETS = {
              "steps; 5-45 min per model on 2 CPU cores, hours for all twelve: choose --models).",
              dataclasses.replace(_QUICK, preset="long", steps=1500, ideal_junction=True,
                                  rnn_steps=None, rnn_patience=None)),
+    "transfer": ("The trackers the semantics study reads (thesis 4.3: pre-trained until "
+                 "convergence): quick's junction and schedule, GRU3DilConvBias_48, "
+                 "GRU3DilConv_48 and GRU3DilConvBias_16 trained 600 steps (3x quick), "
+                 "patience 6; about 20 min on 2 CPU cores.",
+                 dataclasses.replace(_QUICK, preset="transfer", models=TRANSFER_MODELS,
+                                     steps=600, patience=6)),
     "paper": ("Thesis scale: 100 x 100 at 0.2 m, 40 frames (10/10 twice), 65 min train / 10 min "
               "test at 8 Hz, Adagrad 0.01, batch 1, early stopping.",
               Config(preset="paper")),

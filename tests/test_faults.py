@@ -401,7 +401,7 @@ CLI_CASES = [
     (road_layout, ["--layouts", "nowhere"], "--layouts"),
     (road_layout, ["--examples", "train_0"], "--examples"),
     (road_layout, ["--optimizer", "rmsprop"], "--optimizer"),
-    (semantics, ["--trackers", "nope"], "--trackers"),
+    (semantics, ["--trackers", "a/b"], "--trackers"),
     (semantics, ["--n-label-train", "1"], "--n-label-train"),
     (semantics, ["--ms-n-train", "1"], "--ms-n-train"),
     (semantics, ["--untrained-seeds", "1", "1"], "--untrained-seeds"),

@@ -117,3 +117,18 @@ def test_an_unknown_tracker_preset_names_the_flag(tmp_path):
                                            "experiments.static_intersection nope --train-only"):
         semantics.junction_trackers(cfg)
 
+
+def test_quick_reads_the_transfer_trackers_which_are_quicks_trained_longer():
+    """The semantics study reads static_intersection `transfer`: the Table 4.1 models on quick's
+    junction data and schedule, with three times quick's step budget."""
+    from experiments import static_intersection as si_exp
+
+    _, cfg = semantics.PRESETS["quick"]
+    quick, transfer = si_exp.PRESETS["quick"][1], si_exp.PRESETS[cfg.trackers][1]
+    assert cfg.trackers == "transfer" and transfer.models == semantics.PRETRAINED
+    assert si_exp.data_spec(transfer) == si_exp.data_spec(quick)
+    assert list(transfer.shown_mask) == list(quick.shown_mask)
+    assert (transfer.steps, transfer.patience) == (3 * quick.steps, 6)
+    assert dataclasses.replace(transfer, preset="quick", models=quick.models, steps=quick.steps,
+                               patience=quick.patience) == quick
+    assert semantics.MS_TRACKER == "dataset2_GRU3_VO" and cfg.ms_preset == "quick"
