@@ -3,13 +3,14 @@ results format, a time split without overlap, loadable bundles that reproduce th
 predictions, and a replay that writes what it says."""
 import dataclasses
 import json
+import pathlib
 
 import numpy as np
 import pytest
 
 from dtrack import bundle, recording
 from dtrack import filter as dt
-from experiments import recorded, replay, tracking
+from experiments import recorded, replay, reproduce, tracking
 
 LOGS = ("intel", "freiburg_campus")
 NAMES = ("GRU3_VO", "GRU3_no_VO", "last_observed", "last_observed_warped")
@@ -39,6 +40,9 @@ def test_smoke_writes_every_curve_and_the_interval_tables(smoke):
     assert record["logs"]["freiburg_campus"]["timestamps"] == "scan_order"
     assert record["logs"]["intel"]["timestamps"] == "recorded"
     assert json.loads((cfg.out_dir / "metrics.json").read_text()) == record
+    reference = json.loads((pathlib.Path(__file__).parent / "smoke_reference"
+                            / "recorded.json").read_text())
+    assert reproduce.compare(reference, record) == []  # every value, within reproduce's tolerances
 
 
 def test_split_is_in_time_order_without_overlap():
