@@ -247,7 +247,7 @@ def main(cfg: Config) -> dict:
 
 
 def _save_bundle(cfg: Config, tcfg, params, rec, runs, path: pathlib.Path) -> None:
-    best = min(runs, key=lambda r: np.inf if r["best_val_loss"] is None else r["best_val_loss"])
+    best = tracking.best_run(runs)
     period = float(np.median(np.diff(rec.times)))
     bundle.save(path, tcfg, jax.device_get(params), step_period=period, scan=rec.scan,
                 provenance={"experiment": EXPERIMENT, "preset": cfg.preset,

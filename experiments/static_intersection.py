@@ -325,8 +325,7 @@ def main(cfg: Config) -> dict:
         trained[name] = (tcfg, params)
         probs[name] = tracking.predict_probs(tcfg, params, test, cfg.shown_mask)
         f1s[name] = tracking.f1_per_frame(probs[name], test)
-        best = min(runs, key=lambda r: r["best_val_loss"] if r["best_val_loss"] == r[
-            "best_val_loss"] else np.inf)
+        best = tracking.best_run(runs)
         tables["params"][name] = dt.count_params(params)
         tables["epochs_to_converge"][name] = best["epochs_to_converge"]
         tables["steps_run"][name] = best["steps_run"]

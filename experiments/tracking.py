@@ -317,7 +317,8 @@ def bundle_dir(ckpt_root: str | pathlib.Path, experiment: str, preset: str) -> p
 
 
 def best_run(runs: list[dict]) -> dict:
-    """The run summary of `train_and_select` with the lowest validation loss (None = worst)."""
+    """The run summary of `train_and_select` with the lowest validation loss (None or NaN, a run
+    never validated or diverged, ranks last)."""
     return min(runs, key=lambda r: np.inf if r["best_val_loss"] is None
                or r["best_val_loss"] != r["best_val_loss"] else r["best_val_loss"])
 

@@ -117,20 +117,22 @@ def _from_json(cls, values: dict, where: str):
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
 
 
+def _spec(simulator: str, cfg, params, seed: int, sizes: dict[str, int]) -> dict:
+    return {"simulator": simulator, "seed": int(seed),
+            "sizes": {k: int(v) for k, v in sizes.items()}, "config": _to_json(cfg),
+            "params": _to_json(params)}
+
+
 def junction_spec(cfg: si.IntersectionConfig, params: si.IntersectionParams, seed: int,
                   sizes: dict[str, int]) -> dict:
     """JSON description of `junction_splits(cfg, params, seed, sizes)`."""
-    return {"simulator": "sims.intersection", "seed": int(seed),
-            "sizes": {k: int(v) for k, v in sizes.items()}, "config": _to_json(cfg),
-            "params": _to_json(params)}
+    return _spec("sims.intersection", cfg, params, seed, sizes)
 
 
 def moving_sensor_spec(cfg: ms.MovingSensorConfig, params: ms.MovingSensorParams, seed: int,
                        sizes: dict[str, int]) -> dict:
     """JSON description of `moving_sensor_splits(cfg, params, seed, sizes)`."""
-    return {"simulator": "sims.moving_sensor", "seed": int(seed),
-            "sizes": {k: int(v) for k, v in sizes.items()}, "config": _to_json(cfg),
-            "params": _to_json(params)}
+    return _spec("sims.moving_sensor", cfg, params, seed, sizes)
 
 
 _SIMULATORS = {"sims.intersection": (si.IntersectionConfig, si.IntersectionParams,
