@@ -620,6 +620,29 @@ def benchmark_gp() -> str:
                  "The same 5-parameter Matérn 3/2 model on both sides; cold times include JAX compilation.")
 
 
+def performance_summary() -> str:
+    """The README's performance lines: dtrack's training step against PyTorch (one thread, batch 1
+    and 4) and gpenv's fit against scikit-learn in a second fresh process."""
+    bt, gp = load("benchmark_tracking"), load("benchmark_gp")
+    if bt is None and gp is None:
+        return "No results yet: `results/benchmark_tracking/quick/metrics.json` is missing."
+    vs = get(bt, "tables", "vs_pytorch") or {}
+    rows = []
+    for label, key in (("GRU3_VO training step, 45 x 45 (chapter 5)", "gru3vo_45"),
+                       ("GRU3DilConvBias_16 training step, 100 x 100 (chapter 4)", "dilbias16_100")):
+        r1, r4 = vs.get(key + "_b1") or {}, vs.get(key + "_b4") or {}
+        rows.append([label, f"{seconds(r1.get('dtrack_s'))} / {seconds(r4.get('dtrack_s'))}",
+                     f"{num(r1.get('speedup'), 2)}x / {num(r4.get('speedup'), 2)}x",
+                     f"{num(r1.get('speedup_vs_compiled'), 2)}x / {num(r4.get('speedup_vs_compiled'), 2)}x"])
+    cs = get(gp, "tables", "cold_start", "n1000") or {}
+    rows.append(["gpenv GP fit, N = 1000, second fresh process", seconds(cs.get("second_process_s")),
+                 f"{num(cs.get('speedup_second_process'), 1)}x", "-"])
+    head = ("Commands: `python -m experiments.benchmark_tracking`, `python -m experiments.benchmark_gp` "
+            "(one CPU thread; speedup = reference time / ours, measured in the same run).")
+    return "\n".join([head, "", table(["workload", "ours, batch 1 / 4", "vs PyTorch eager (scikit-learn)",
+                                         "vs torch.compile"], rows)])
+
+
 def planning() -> str:
     path = "results/planning/quick/metrics.json"
 
@@ -725,6 +748,7 @@ TABLES: dict[str, Callable[[], str]] = {
     "benchmark_vs_pytorch": benchmark_vs_pytorch,
     "benchmark_memory": benchmark_memory,
     "benchmark_gp": benchmark_gp,
+    "performance_summary": performance_summary,
     "benchmark_dynconv": benchmark_dynconv,
 }
 
