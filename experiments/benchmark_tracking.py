@@ -24,7 +24,9 @@ experiments.moving_sensor on the 45 x 45 grid:
     the same core, and the two alternate step by step; skipped with a message without torch;
   * table `flop_floor`: the convolution FLOPs of a training step (3 x the forward's) over the
     best rate of the network's own convolutions run alone on that core, as a fraction of the
-    measured dtrack step.
+    measured dtrack step;
+  * table `time_breakdown`: where dtrack's step of each of those rows spends its time, from a
+    jax.profiler trace: forward, input-gradient and weight-gradient convolutions, other work.
 Ratios are against the reference from the same run, so they hold on other machines too.
 Writes results/benchmark_tracking/<preset>/metrics.json; docs/performance.md explains the numbers.
 """
@@ -37,6 +39,7 @@ import json
 import os
 import pathlib
 import pickle
+import re
 import subprocess
 import sys
 import tempfile
@@ -274,6 +277,9 @@ def serve(info: dict, handlers: dict, peak) -> None:
         if cmd == "peak":
             _reply(peak())
             continue
+        if cmd == "profile":
+            _reply(handlers["profile"]())
+            continue
         w0, c0 = time.perf_counter(), time.process_time()
         handlers[cmd]()
         _reply({"wall": time.perf_counter() - w0, "cpu": time.process_time() - c0})
@@ -325,7 +331,8 @@ def _jax_session(spec: dict, params, batch) -> tuple[dict, dict, object]:
         jax.block_until_ready(value)
 
     handlers = {"train": step,
-                "forward": lambda: jax.block_until_ready(forward(state[0], batch))}
+                "forward": lambda: jax.block_until_ready(forward(state[0], batch)),
+                "profile": lambda: time_breakdown(step, train.as_text(), tcfg.grid_shape)}
     step()
     handlers["forward"]()
 
@@ -339,6 +346,65 @@ def _jax_session(spec: dict, params, batch) -> tuple[dict, dict, object]:
         return rates
 
     return info, handlers, peak
+
+
+_HLO_OP = re.compile(r"^\s*(?:ROOT\s+)?%?([^\s=]+)\s*=\s*\w+\[([\d,]*)\]\S*\s+([\w\-]+)\(")
+_CONTAINERS = {"while", "call", "conditional", "tuple", "get-tuple-element", "parameter",
+               "constant", "bitcast"}
+BREAKDOWN = ("forward_conv", "input_grad_conv", "weight_grad_conv", "other")
+"""Kinds of work in table `time_breakdown`: the convolutions of the forward pass, those of the
+backward pass giving input gradients and weight gradients, and every other operation
+(elementwise gates, copies and transposes, the warp, the decoder's taps, the loss)."""
+
+
+def op_kinds(hlo_text: str, grid: tuple[int, int]) -> dict[str, str]:
+    """HLO instruction name -> one of BREAKDOWN, for the instructions of a compiled program
+    that do work (loops, calls and tuple plumbing are left out). A convolution, or a fusion
+    XLA built around one, is told apart by the JAX operation it came from: under `transpose`
+    it belongs to the backward pass, and there its output is a kernel (not a grid) when it is a
+    weight gradient."""
+    kinds = {}
+    for line in hlo_text.splitlines():
+        m = _HLO_OP.match(line)
+        if not m or m.group(3) in _CONTAINERS:
+            continue
+        name, dims, op = m.group(1), [int(d) for d in m.group(2).split(",") if d], m.group(3)
+        if op in ("convolution", "fusion") and 'conv_general_dilated"' in line:
+            if "transpose(" not in line:
+                kinds[name] = "forward_conv"
+            else:
+                on_grid = len(dims) == 4 and tuple(dims[1:3]) == tuple(grid)
+                kinds[name] = "input_grad_conv" if on_grid else "weight_grad_conv"
+        else:
+            kinds[name] = "other"
+    return kinds
+
+
+def time_breakdown(step, hlo_text: str, grid: tuple[int, int], steps: int = 3) -> dict:
+    """Milliseconds per call of `step` (a compiled training step) by kind of work: a
+    jax.profiler trace of `steps` calls, its operations summed by `op_kinds`. `dispatch_ms` is
+    the wall time no operation accounts for (the runtime between operations)."""
+    kinds = op_kinds(hlo_text, grid)
+    totals = dict.fromkeys(BREAKDOWN, 0.0)
+    with tempfile.TemporaryDirectory() as tmp:
+        jax.profiler.start_trace(tmp)
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            step()
+        wall = time.perf_counter() - t0
+        jax.profiler.stop_trace()
+        for path in pathlib.Path(tmp).rglob("*.xplane.pb"):
+            for plane in jax.profiler.ProfileData.from_file(str(path)).planes:
+                for line in plane.lines:
+                    for event in line.events:
+                        kind = kinds.get(event.name)
+                        if kind is not None:
+                            totals[kind] += event.duration_ns / 1e6 / steps
+    row = {f"{k}_ms": v for k, v in totals.items()}
+    row["wall_ms"] = wall * 1e3 / steps
+    row["dispatch_ms"] = row["wall_ms"] - sum(totals.values())
+    row["conv_fraction"] = sum(totals[k] for k in BREAKDOWN[:3]) / row["wall_ms"]
+    return row
 
 
 def worker() -> None:
@@ -426,13 +492,14 @@ def _row_vs_pytorch(cfg: Config, row: str, core: int, with_torch: bool) -> tuple
                 commands[name] = ("torch", f"train/{mode}")
                 commands[f"{name}_forward"] = ("torch", f"forward/{mode}")
         times = _median_times(workers, commands, cfg.pytorch_repeats)
+        breakdown = workers["jax"]("profile")
         rates = {f"dtrack {k}": v for k, v in workers["jax"]("peak").items()}
         if with_torch:
             rates.update({f"torch {k}": v for k, v in workers["torch"]("peak").items()})
         infos = {k: w.info for k, w in workers.items()}
         for w in workers.values():
             w.close()
-    return _vs_row(times, infos), _floor_row(tcfg, b, cfg.seq_len, times, rates)
+    return _vs_row(times, infos), _floor_row(tcfg, b, cfg.seq_len, times, rates), breakdown
 
 
 def _vs_row(times: dict, infos: dict) -> dict:
@@ -560,20 +627,20 @@ def _paper_memory(cfg: Config) -> dict:
     return rows
 
 
-def _vs_pytorch(cfg: Config) -> tuple[dict, dict]:
+def _vs_pytorch(cfg: Config) -> tuple[dict, dict, dict]:
     with_torch = importlib.util.find_spec("torch") is not None
     if not with_torch:
         print("vs_pytorch: torch is not installed (pip install -e .[bench]); timing dtrack alone",
               flush=True)
     core = cfg.core if cfg.core >= 0 else max(os.sched_getaffinity(0))
-    vs, floor = {}, {}
+    vs, floor, breakdown = {}, {}, {}
     for row in cfg.pytorch_rows:
-        vs[row], floor[row] = _row_vs_pytorch(cfg, row, core, with_torch)
+        vs[row], floor[row], breakdown[row] = _row_vs_pytorch(cfg, row, core, with_torch)
         print(row, {k: (round(v, 4) if isinstance(v, float) else v) for k, v in vs[row].items()},
               flush=True)
     if not with_torch:
         vs = {"skipped": "torch is not installed: pip install -e .[bench]", **vs}
-    return vs, floor
+    return vs, floor, breakdown
 
 
 def main(cfg: Config) -> dict:
@@ -603,7 +670,7 @@ def main(cfg: Config) -> dict:
     print("simulator", tables["simulator"], flush=True)
     if cfg.paper_rows:
         tables["paper_memory"] = _paper_memory(cfg)
-    tables["vs_pytorch"], tables["flop_floor"] = _vs_pytorch(cfg)
+    tables["vs_pytorch"], tables["flop_floor"], tables["time_breakdown"] = _vs_pytorch(cfg)
     print("flop_floor", {r: round(float(v["fraction"]), 3)
                          for r, v in tables["flop_floor"].items()})
     out = pathlib.Path(cfg.out) / EXPERIMENT / cfg.preset

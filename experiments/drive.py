@@ -86,8 +86,8 @@ class Config(tracking.TrainingFields):
 
 
 PRESETS = {
-    "smoke": ("About a minute: 40 s of drive by 2 egos, a tiny model, a few steps.",
-              Config(preset="smoke", duration=40.0, warmup=30.0, n_egos=2, height=18, width=12,
+    "smoke": ("About a minute: 60 s of drive by 4 egos, a tiny model, a few steps.",
+              Config(preset="smoke", duration=60.0, warmup=30.0, n_egos=4, height=18, width=12,
                      cell_size=1.6, features=4, steps=4, batch_size=2, eval_every=2,
                      ckpt_every=2, optimizer="adam", learning_rate=3e-3, progress=False)),
     "quick": ("Default, ~30 min on 2 CPU cores: 0.8 m cells, 10-frame sequences, 8 maps.",

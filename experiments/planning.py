@@ -106,6 +106,9 @@ class Config(tracking.TrainingFields):
     rendering, vocabulary and GP settings it uses."""
     envelope_offsets: tuple[float, ...] | None = None
     """Repeat offsets [m] the envelope GP is trained on (None: the localisation preset's)."""
+    render_cache: str | None = "preset"
+    """Folder of the park's cached renders: 'preset' for the envelope preset's (shared with
+    experiments.localisation), a path, or None for no cache."""
     envelope_gap: float = 30.0
     """Largest distance along the route between A and B, metres."""
     envelope_weight: float = 4.0
@@ -314,7 +317,8 @@ def envelope_study(cfg: Config) -> tuple[dict, dict]:
     lcfg = study.SETTINGS[cfg.envelope_preset]
     col = lcfg.collect if cfg.envelope_offsets is None else dataclasses.replace(
         lcfg.collect, offsets=tuple(cfg.envelope_offsets))
-    cache = None if lcfg.cache_dir is None else pathlib.Path(lcfg.cache_dir).expanduser()
+    folder = lcfg.cache_dir if cfg.render_cache == "preset" else cfg.render_cache
+    cache = None if folder is None else pathlib.Path(folder).expanduser()
     world = build_park(col.world_seed, n_far_trees=col.n_far_trees)
     desc, _ = vocabulary_descriptors(col, cache_dir=cache, world=world)
     vocab = features.build_vocabulary(desc, lcfg.n_words, iterations=lcfg.vocab_iterations,

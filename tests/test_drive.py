@@ -1,6 +1,9 @@
 """The SUMO drive (sims.sumo_drive, experiments.drive): SUMO's angle and front-bumper convention,
 the lidar seeing an agent where it is (ahead on the grid, labelled by class), the geographic split
 keeping train and test frames apart, odometry noise, and one real SUMO run on the Helsinki map."""
+import json
+import pathlib
+
 import numpy as np
 import pytest
 
@@ -111,7 +114,7 @@ def test_smoke_drive_end_to_end(tmp_path):
     pytest.importorskip("sumo")
     pytest.importorskip("pyrosm")
     pytest.importorskip("osmium")
-    from experiments import drive
+    from experiments import drive, reproduce
     cfg = drive.PRESETS["smoke"][1]
     import dataclasses
     cfg = dataclasses.replace(cfg, out=str(tmp_path / "results"),
@@ -125,6 +128,9 @@ def test_smoke_drive_end_to_end(tmp_path):
         assert sum(r["frames"] for r in rows.values()) == n_blanked
     rec = m["drive"]
     assert rec["frames"]["train"] > 0 and rec["frames"]["test"] > 0
+    reference = json.loads((pathlib.Path(__file__).parent / "smoke_reference"
+                            / "drive.json").read_text())
+    assert reproduce.compare(reference, m) == []  # every value, within reproduce's tolerances
 
 
 def test_body_follows_the_front_bumper_smoothly():
