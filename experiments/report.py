@@ -568,6 +568,30 @@ def benchmark_vs_pytorch() -> str:
                  "GRU3DilConvBias_16 on 100 x 100; b1 / b4 the batch size.")
 
 
+def benchmark_breakdown() -> str:
+    path = "results/benchmark_tracking/quick/metrics.json"
+
+    def body(m):
+        rows = [[name, seconds(_ms(r, "wall_ms")), seconds(_ms(r, "forward_conv_ms")),
+                 seconds(_ms(r, "input_grad_conv_ms")), seconds(_ms(r, "weight_grad_conv_ms")),
+                 seconds(_ms(r, "other_ms")), seconds(_ms(r, "dispatch_ms")),
+                 num(r.get("conv_fraction"), 2)]
+                for name, r in (get(m, "tables", "time_breakdown") or {}).items()
+                if isinstance(r, dict)]
+        return table(["row (one thread)", "traced step", "forward convolutions",
+                      "input-gradient convolutions", "weight-gradient convolutions", "other work",
+                      "between operations", "convolution share"], rows)
+
+    return block(load("benchmark_tracking"), path, body,
+                 "Where dtrack's training step of each row spends its time: a jax.profiler trace "
+                 "of three steps, operations summed by kind (table `time_breakdown`).")
+
+
+def _ms(row: dict, key: str):
+    v = row.get(key)
+    return v / 1000.0 if isinstance(v, (int, float)) else None
+
+
 def benchmark_memory() -> str:
     path = "results/benchmark_tracking/quick/metrics.json"
 
@@ -746,6 +770,7 @@ TABLES: dict[str, Callable[[], str]] = {
     "planning_summary": planning_summary,
     "benchmark_tracking": benchmark_tracking,
     "benchmark_vs_pytorch": benchmark_vs_pytorch,
+    "benchmark_breakdown": benchmark_breakdown,
     "benchmark_memory": benchmark_memory,
     "benchmark_gp": benchmark_gp,
     "performance_summary": performance_summary,
