@@ -267,7 +267,8 @@ def _reply(msg: dict) -> None:
 
 def serve(info: dict, handlers: dict, peak) -> None:
     """A one-thread worker's loop: `info`, then for every command on stdin one timed call of
-    `handlers[command]` (`{'wall': s, 'cpu': s}`), or the peak convolution rates for 'peak'."""
+    `handlers[command]` (`{'wall': s, 'cpu': s}`), the peak convolution rates for 'peak', or
+    the time breakdown `handlers['profile']` returns for 'profile'."""
     _reply(dict(info, threads=len(os.listdir("/proc/self/task")),
                 affinity=sorted(os.sched_getaffinity(0))))
     for line in sys.stdin:
