@@ -350,7 +350,7 @@ def _jax_session(spec: dict, params, batch) -> tuple[dict, dict, object]:
 
 
 _HLO_OP = re.compile(r"^\s*(?:ROOT\s+)?%?([^\s=]+)\s*=\s*\w+\[([\d,]*)\]\S*\s+([\w\-]+)\(")
-_CONTAINERS = {"while", "call", "conditional", "tuple", "get-tuple-element", "parameter",
+_NO_WORK = {"while", "call", "conditional", "tuple", "get-tuple-element", "parameter",
                "constant", "bitcast"}
 BREAKDOWN = ("forward_conv", "input_grad_conv", "weight_grad_conv", "other")
 """Kinds of work in table `time_breakdown`: the convolutions of the forward pass, those of the
@@ -367,7 +367,7 @@ def op_kinds(hlo_text: str, grid: tuple[int, int]) -> dict[str, str]:
     kinds = {}
     for line in hlo_text.splitlines():
         m = _HLO_OP.match(line)
-        if not m or m.group(3) in _CONTAINERS:
+        if not m or m.group(3) in _NO_WORK:
             continue
         name, dims, op = m.group(1), [int(d) for d in m.group(2).split(",") if d], m.group(3)
         if op in ("convolution", "fusion") and 'conv_general_dilated"' in line:

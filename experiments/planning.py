@@ -106,9 +106,9 @@ class Config(tracking.TrainingFields):
     rendering, vocabulary and GP settings it uses."""
     envelope_offsets: tuple[float, ...] | None = None
     """Repeat offsets [m] the envelope GP is trained on (None: the localisation preset's)."""
-    render_cache: str | None = "preset"
-    """Folder of the park's cached renders: 'preset' for the envelope preset's (shared with
-    experiments.localisation), a path, or None for no cache."""
+    render_cache: pathlib.Path | None = study.StudyFields.cache_dir
+    """Folder of the park's cached renders (by default the one experiments.localisation uses);
+    None: no cache."""
     envelope_gap: float = 30.0
     """Largest distance along the route between A and B, metres."""
     envelope_weight: float = 4.0
@@ -317,8 +317,7 @@ def envelope_study(cfg: Config) -> tuple[dict, dict]:
     lcfg = study.SETTINGS[cfg.envelope_preset]
     col = lcfg.collect if cfg.envelope_offsets is None else dataclasses.replace(
         lcfg.collect, offsets=tuple(cfg.envelope_offsets))
-    folder = lcfg.cache_dir if cfg.render_cache == "preset" else cfg.render_cache
-    cache = None if folder is None else pathlib.Path(folder).expanduser()
+    cache = None if cfg.render_cache is None else pathlib.Path(cfg.render_cache).expanduser()
     world = build_park(col.world_seed, n_far_trees=col.n_far_trees)
     desc, _ = vocabulary_descriptors(col, cache_dir=cache, world=world)
     vocab = features.build_vocabulary(desc, lcfg.n_words, iterations=lcfg.vocab_iterations,
