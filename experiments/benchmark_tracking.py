@@ -21,7 +21,9 @@ experiments.moving_sensor on the 45 x 45 grid:
     against the same network in PyTorch eager and under torch.compile
     (experiments.torch_reference), GRU3_VO (8 maps, 5x5, 45 x 45, warp) and GRU3DilConvBias_16
     (100 x 100) at batch 1 and 4, 20 frames; each framework runs in its own subprocess pinned to
-    the same core, and the two alternate step by step; skipped with a message without torch;
+    the same core, and the two alternate step by step; skipped with a message without torch.
+    Both run with glibc keeping freed memory (`experiments.keep_freed_memory`), as the CLIs do; a third
+    worker times dtrack with glibc's default (column `keep_freed_memory_speedup`);
   * table `flop_floor`: the convolution FLOPs of a training step (3 x the forward's) over the
     best rate of the network's own convolutions run alone on that core, as a fraction of the
     measured dtrack step;
@@ -427,7 +429,9 @@ class _Worker:
 
     def __init__(self, spec: dict, core: int, env: dict, log):
         # Pinned before anything starts a thread; every thread started later inherits it.
-        code = (f"import os; os.sched_setaffinity(0, {{{int(core)}}}); "
+        # glibc keeps freed memory (as `python -m experiments.X` has it) unless the spec says not.
+        keep = "experiments.keep_freed_memory(); " if spec.get("keep_freed_memory", True) else ""
+        code = (f"import os; os.sched_setaffinity(0, {{{int(core)}}}); import experiments; {keep}"
                 "import experiments.benchmark_tracking as b; b.worker()")
         self.log = log
         self.proc = subprocess.Popen([sys.executable, "-c", code, json.dumps(spec)],
@@ -483,8 +487,11 @@ def _row_vs_pytorch(cfg: Config, row: str, core: int, with_torch: bool) -> tuple
         data = pathlib.Path(tmp) / "data.pkl"
         data.write_bytes(pickle.dumps((params, batch)))
         spec = {"row": row, "data": str(data), "compile": cfg.torch_compile}
-        workers = {"jax": _Worker({**spec, "framework": "jax"}, core, _ONE_THREAD["jax"], log)}
-        commands = {"dtrack": ("jax", "train"), "dtrack_forward": ("jax", "forward")}
+        workers = {"jax": _Worker({**spec, "framework": "jax"}, core, _ONE_THREAD["jax"], log),
+                   "jax_glibc": _Worker({**spec, "framework": "jax", "keep_freed_memory": False},
+                                        core, _ONE_THREAD["jax"], log)}
+        commands = {"dtrack": ("jax", "train"), "dtrack_forward": ("jax", "forward"),
+                    "dtrack_glibc_default": ("jax_glibc", "train")}
         if with_torch:
             workers["torch"] = _Worker({**spec, "framework": "torch"}, core,
                                        _ONE_THREAD["torch"], log)
@@ -511,7 +518,8 @@ def _vs_row(times: dict, infos: dict) -> dict:
     jx = infos["jax"]
     row.update({"dtrack_compile_s": jx["compile_s"], "dtrack_forward_compile_s":
                 jx["forward_compile_s"], "params": jx["params"], "dtrack_loss": jx["loss"],
-                "threads_dtrack_process": jx["threads"], "core": jx["affinity"]})
+                "threads_dtrack_process": jx["threads"], "core": jx["affinity"],
+                "keep_freed_memory_speedup": row["dtrack_glibc_default_s"] / row["dtrack_s"]})
     if "torch" in infos:
         tc = infos["torch"]
         row["speedup"] = row["torch_s"] / row["dtrack_s"]

@@ -57,7 +57,7 @@ def test_report_survives_absent_curves_and_keys(monkeypatch):
 
 def test_readme_is_short():
     n = len(README.read_text().splitlines())
-    assert n <= 165, f"README.md has {n} lines (limit 165: a product page of about 150)"
+    assert n <= 160, f"README.md has {n} lines (limit 160: a product page of about 150)"
 
 
 @pytest.mark.parametrize("page", PAGES, ids=lambda p: p.name)
