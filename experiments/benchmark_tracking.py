@@ -23,7 +23,8 @@ experiments.moving_sensor on the 45 x 45 grid:
     (100 x 100) at batch 1 and 4, 20 frames; each framework runs in its own subprocess pinned to
     the same core, and the two alternate step by step; skipped with a message without torch.
     Both run with glibc keeping freed memory (`experiments.keep_freed_memory`), as the CLIs do; a third
-    worker times dtrack with glibc's default (column `keep_freed_memory_speedup`);
+    worker times dtrack with glibc's default (column `keep_freed_memory_speedup`; `*_page_faults`
+    are the minor page faults of a step);
   * table `flop_floor`: the convolution FLOPs of a training step (3 x the forward's) over the
     best rate of the network's own convolutions run alone on that core, as a fraction of the
     measured dtrack step;
@@ -42,6 +43,7 @@ import os
 import pathlib
 import pickle
 import re
+import resource
 import subprocess
 import sys
 import tempfile
@@ -269,8 +271,9 @@ def _reply(msg: dict) -> None:
 
 def serve(info: dict, handlers: dict, peak) -> None:
     """A one-thread worker's loop: `info`, then for every command on stdin one timed call of
-    `handlers[command]` (`{'wall': s, 'cpu': s}`), the peak convolution rates for 'peak', or
-    the time breakdown `handlers['profile']` returns for 'profile'."""
+    `handlers[command]` (`{'wall': s, 'cpu': s, 'faults': minor page faults}`), the peak
+    convolution rates for 'peak', or the time breakdown `handlers['profile']` returns for
+    'profile'."""
     _reply(dict(info, threads=len(os.listdir("/proc/self/task")),
                 affinity=sorted(os.sched_getaffinity(0))))
     for line in sys.stdin:
@@ -283,9 +286,11 @@ def serve(info: dict, handlers: dict, peak) -> None:
         if cmd == "profile":
             _reply(handlers["profile"]())
             continue
+        f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         w0, c0 = time.perf_counter(), time.process_time()
         handlers[cmd]()
-        _reply({"wall": time.perf_counter() - w0, "cpu": time.process_time() - c0})
+        _reply({"wall": time.perf_counter() - w0, "cpu": time.process_time() - c0,
+                "faults": resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0})
 
 
 def _best_rate(run, flops: float, repeats: int = 5) -> float:
@@ -475,7 +480,8 @@ def _median_times(workers: dict, commands: dict, repeats: int) -> dict:
         for key, (name, cmd) in commands.items():
             times[key].append(workers[name](cmd))
     return {key: {"wall": float(np.median([t["wall"] for t in ts])),
-                  "cpu_per_wall": float(sum(t["cpu"] for t in ts) / sum(t["wall"] for t in ts))}
+                  "cpu_per_wall": float(sum(t["cpu"] for t in ts) / sum(t["wall"] for t in ts)),
+                  "page_faults": float(np.median([t["faults"] for t in ts]))}
             for key, ts in times.items()}
 
 
@@ -515,6 +521,7 @@ def _vs_row(times: dict, infos: dict) -> dict:
     row.update({f"{k[:-8]}_forward_s": v["wall"] for k, v in times.items()
                 if k.endswith("_forward")})
     row.update({f"{k}_cpu_per_wall": v["cpu_per_wall"] for k, v in times.items()})
+    row.update({f"{k}_page_faults": v["page_faults"] for k, v in times.items()})
     jx = infos["jax"]
     row.update({"dtrack_compile_s": jx["compile_s"], "dtrack_forward_compile_s":
                 jx["forward_compile_s"], "params": jx["params"], "dtrack_loss": jx["loss"],
@@ -571,7 +578,6 @@ def _peak_rss_mb() -> float:
     for line in pathlib.Path("/proc/self/status").read_text().splitlines():
         if line.startswith("VmHWM:"):
             return int(line.split()[1]) / 1024
-    import resource  # not Linux: the best available
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 

@@ -556,11 +556,12 @@ def benchmark_vs_pytorch() -> str:
         rows = [[name, seconds(r.get("dtrack_s")), seconds(r.get("torch_s")),
                  seconds(r.get("compiled_s")), num(r.get("speedup"), 2) + "x",
                  num(r.get("speedup_vs_compiled"), 2) + "x",
-                 num(get(floor, name, "fraction"), 2)]
+                 num(get(floor, name, "fraction"), 2), seconds(r.get("dtrack_glibc_default_s")),
+                 num(r.get("keep_freed_memory_speedup"), 2) + "x"]
                 for name, r in vs.items() if isinstance(r, dict)]
         return table(["row (20 frames, one thread)", "dtrack", "PyTorch eager", "torch.compile",
-                      "speedup vs eager", "speedup vs compiled", "fraction of the FLOP floor"],
-                     rows)
+                      "speedup vs eager", "speedup vs compiled", "fraction of the FLOP floor",
+                      "dtrack, glibc's default", "gain from kept memory"], rows)
 
     return block(load("benchmark_tracking"), path, body,
                  "One training step (forward, backward, Adam) of the same network: gru3vo_45 is "
