@@ -2,12 +2,13 @@
 
 Run that way, the package first has glibc keep freed memory mapped (`keep_freed_memory`), before
 NumPy or JAX start a thread. An XLA:CPU program takes its temporaries as one buffer per call and
-frees it after: 397 MB for the 100 x 100 training step of GRU3DilConvBias_16 at batch 1. glibc
-serves a block that size by a fresh `mmap` and unmaps it on free, so on every step the kernel
-maps and zeroes each 4 KiB page again (about 98 000 page faults per step). With one malloc arena,
+frees it after: hundreds of MB for a 100 x 100 training step. glibc serves a block that size by
+a fresh `mmap` and unmaps it on free, so on every step the kernel maps and zeroes each 4 KiB page
+again (the `*_page_faults` of table `vs_pytorch` in results/benchmark_tracking). With one arena,
 no `mmap` and no trimming, the buffer comes from the heap and stays mapped between steps. Nothing
-computed changes, only where the bytes live; the process keeps its peak memory instead of
-returning it. `PREDICTIVE_SENSING_KEEP_FREED_MEMORY=0` turns it off (docs/performance.md).
+computed changes, only where the bytes live; the process keeps its peak memory (and a few freed
+copies of its largest buffer) instead of returning it. `PREDICTIVE_SENSING_KEEP_FREED_MEMORY=0`
+turns it off (docs/performance.md).
 """
 import ctypes
 import os

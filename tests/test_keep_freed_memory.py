@@ -1,4 +1,4 @@
-"""experiments.keep_freed_memory: a large XLA buffer is not faulted in afresh on every call."""
+"""experiments.keep_freed_memory: a large XLA temporary is not faulted in afresh on every call."""
 import json
 import os
 import subprocess
@@ -9,23 +9,26 @@ import pytest
 
 import experiments
 
-PAGES = 16 * 2**20 * 4 // 4096  # the 64 MiB output of each call, in 4 KiB pages
+PAGES = 4096 * 4096 * 4 // 4096  # the 64 MiB temporary of each call, in 4 KiB pages
 
-# sys.argv[0] is "-m" while `python -m experiments.<name>` imports the package.
+# sys.argv[0] is "-m" while `python -m experiments.<name>` imports the package. The first calls
+# may still fault: an aligned request does not always fit a freed block until the heap holds a
+# few of them, so the check reads the calls after 20.
 CHILD = textwrap.dedent("""
     import json, resource, sys
     sys.argv[:1] = [sys.argv[1]]
     import experiments
     import jax, jax.numpy as jnp
-    f = jax.jit(lambda x: x + 1.0)
-    x = jnp.zeros((16 * 2**20,), jnp.float32)  # above glibc's largest mmap threshold (32 MiB)
-    f(x).block_until_ready()
+    # The outer product is a 64 MiB temporary feeding the matrix-vector product (above
+    # glibc's largest mmap threshold, 32 MiB).
+    f = jax.jit(lambda a, c: jnp.sin(jnp.outer(a, a)) @ c)
+    a = jnp.linspace(0.0, 1.0, 4096, dtype=jnp.float32)
     faults = []
-    for _ in range(5):
+    for _ in range(30):
         r0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-        y = f(x); y.block_until_ready(); del y
+        f(a, a).block_until_ready()
         faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0)
-    print(json.dumps({"kept": experiments.KEPT, "faults": min(faults)}))
+    print(json.dumps({"kept": experiments.KEPT, "faults": faults[20:]}))
 """)
 
 
@@ -38,14 +41,14 @@ def _child(argv0: str, **env) -> dict:
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
 
 
-@pytest.mark.parametrize("attempt", range(3))  # the arena a thread gets is not fixed: repeat
-def test_a_cli_process_reuses_the_freed_block_and_a_plain_import_does_not(attempt):
+@pytest.mark.parametrize("attempt", range(2))  # where glibc places blocks varies by run
+def test_a_cli_process_reuses_the_freed_temporary_and_a_plain_import_does_not(attempt):
     cli, plain = _child("-m"), _child("-c")
     assert cli["kept"] is True and plain["kept"] is False
-    assert plain["faults"] >= PAGES // 2  # glibc maps a fresh block per call
-    assert cli["faults"] <= PAGES // 50  # the freed block is reused, its pages still mapped
+    assert min(plain["faults"]) >= PAGES // 2  # glibc maps a fresh block per call
+    assert max(cli["faults"]) <= PAGES // 50  # a freed block is reused, its pages still mapped
 
 
 def test_off_switch_leaves_glibc_as_it_is():
     off = _child("-m", **{experiments.OFF_SWITCH: "0"})
-    assert off["kept"] is False and off["faults"] >= PAGES // 2
+    assert off["kept"] is False and min(off["faults"]) >= PAGES // 2
