@@ -22,9 +22,9 @@ experiments.moving_sensor on the 45 x 45 grid:
     (experiments.torch_reference), GRU3_VO (8 maps, 5x5, 45 x 45, warp) and GRU3DilConvBias_16
     (100 x 100) at batch 1 and 4, 20 frames; each framework runs in its own subprocess pinned to
     the same core, and the two alternate step by step; skipped with a message without torch.
-    Both run with glibc keeping freed memory (`experiments.keep_freed_memory`), as the CLIs do; a third
-    worker times dtrack with glibc's default (column `keep_freed_memory_speedup`; `*_page_faults`
-    are the minor page faults of a step);
+    Both run with glibc keeping freed memory (`experiments.keep_freed_memory`), as the CLIs
+    do; a third worker times dtrack with glibc's default (column `keep_freed_memory_speedup`;
+    `*_page_faults` are the minor page faults of a step);
   * table `flop_floor`: the convolution FLOPs of a training step (3 x the forward's) over the
     best rate of the network's own convolutions run alone on that core, as a fraction of the
     measured dtrack step;
