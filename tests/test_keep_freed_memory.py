@@ -1,6 +1,7 @@
 """experiments.keep_freed_memory: a large XLA temporary is not faulted in afresh on every call."""
 import json
 import os
+import platform
 import subprocess
 import sys
 import textwrap
@@ -38,7 +39,7 @@ def _child(argv0: str, **env) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+pytestmark = pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's mallopt")
 
 
 def test_a_cli_process_reuses_the_freed_temporary_and_a_plain_import_does_not():
