@@ -42,15 +42,23 @@ def _child(argv0: str, **env) -> dict:
 pytestmark = pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's mallopt")
 
 
+def _faults_per_page_or_skip(record: dict) -> None:
+    """glibc's default maps a fresh block per call; where the kernel backs it otherwise (for
+    example transparent huge pages always on), there are no per-page faults to spare."""
+    if min(record["faults"]) < PAGES // 2:
+        pytest.skip(f"{min(record['faults'])} faults per call under glibc's default here")
+
+
 def test_a_cli_process_reuses_the_freed_temporary_and_a_plain_import_does_not():
     cli, plain = _child("-m"), _child("-c")
     assert cli["kept"] is True and plain["kept"] is False
-    assert min(plain["faults"]) >= PAGES // 2  # glibc maps a fresh block per call
+    _faults_per_page_or_skip(plain)
     # A freed block is reused, its pages still mapped: most calls fault nothing.
     assert sorted(cli["faults"])[len(cli["faults"]) // 2] <= PAGES // 50
     assert sum(cli["faults"]) <= 0.5 * sum(plain["faults"])
 
 
 def test_off_switch_leaves_glibc_as_it_is():
-    off = _child("-m", **{experiments.OFF_SWITCH: "0"})
+    off, plain = _child("-m", **{experiments.OFF_SWITCH: "0"}), _child("-c")
+    _faults_per_page_or_skip(plain)
     assert off["kept"] is False and min(off["faults"]) >= PAGES // 2
