@@ -49,7 +49,8 @@ def smoke_ckpt_root(tmp_path_factory):
 # ----------------------------------------------------------------------------- slow tests, faults
 def pytest_addoption(parser):
     parser.addoption("--slow", action="store_true",
-                     help="also run the tests marked slow (end-to-end kill and CLI runs)")
+                     help="also run the tests marked slow or experiment (end-to-end kill, CLI "
+                          "and experiment smoke runs)")
     parser.addoption("--fault-report", metavar="PATH",
                      help="write the fault ledger (every bad input or fault, by outcome) as JSON")
 
@@ -63,7 +64,7 @@ SHARED_TRACKERS = ("test_static_intersection.py", "test_experiments.py", "test_r
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
     """Groups for `--dist loadgroup` (one per file, one for SHARED_TRACKERS, in its order);
-    tests marked slow are skipped unless --slow is given or -m selects them."""
+    tests marked slow or experiment are skipped unless --slow is given or -m names the mark."""
     rank = {name: i for i, name in enumerate(SHARED_TRACKERS)}
     shared = sorted((it for it in items if it.path.name in rank),
                     key=lambda it: rank[it.path.name])  # stable: file order kept within
@@ -74,12 +75,16 @@ def pytest_collection_modifyitems(config, items):
         group = "shared_trackers" if name in SHARED_TRACKERS else name
         if item.get_closest_marker("xdist_group") is None:
             item.add_marker(pytest.mark.xdist_group(group))
-    if config.getoption("--slow") or "slow" in (config.getoption("-m") or ""):
+    if config.getoption("--slow"):
         return
-    skip = pytest.mark.skip(reason="slow: run with --slow (or -m slow)")
-    for item in items:
-        if "slow" in item.keywords:
-            item.add_marker(skip)
+    expression = config.getoption("-m") or ""
+    for mark in ("slow", "experiment"):
+        if mark in expression:
+            continue
+        skip = pytest.mark.skip(reason=f"{mark}: run with -m {mark} (or --slow)")
+        for item in items:
+            if mark in item.keywords:
+                item.add_marker(skip)
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus, config):

@@ -8,6 +8,7 @@ from dtrack import bundle
 from experiments import moving_sensor, results, tracking
 
 
+@pytest.mark.experiment
 def test_moving_sensor_smoke_writes_spec_results(tmp_path, smoke_ckpt_root):
     _, cfg = moving_sensor.PRESETS["smoke"]
     cfg = cfg.__class__(**{**cfg.__dict__, "out": str(tmp_path / "r"),

@@ -95,6 +95,7 @@ def test_f1_golden_values():
         localisation.Config(train_offsets=(0.3,))
 
 
+@pytest.mark.experiment
 def test_smoke_run_writes_metrics(tmp_path):
     cfg = dataclasses.replace(localisation.PRESETS["smoke"][1], out=str(tmp_path), cache_dir=tmp_path / "cache",
                               figures=False)

@@ -9,6 +9,8 @@ import pytest
 
 from experiments import planning, reproduce
 
+pytestmark = pytest.mark.experiment
+
 CROSSING = {"current_scan", "last_observed_warped", "model_free", "deep_tracker",
             "deep_tracker_risk", "oracle"}
 

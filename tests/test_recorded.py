@@ -24,6 +24,7 @@ def smoke(tmp_path_factory, smoke_ckpt_root):
     return cfg, recorded.main(cfg)
 
 
+@pytest.mark.experiment
 def test_smoke_writes_every_curve_and_the_interval_tables(smoke):
     cfg, record = smoke
     assert set(record["curves"]) == {f"{log}/{n}" for log in LOGS for n in NAMES}
@@ -59,6 +60,7 @@ def test_split_is_in_time_order_without_overlap():
                                ego[data["test"]["start"][0] + 1:][:cfg.seq_len - 1])
 
 
+@pytest.mark.experiment
 def test_bundle_reproduces_the_experiment_predictions(smoke):
     cfg, record = smoke
     trained = bundle.load(cfg.out_dir / "bundles" / "intel_GRU3_VO")
@@ -72,6 +74,7 @@ def test_bundle_reproduces_the_experiment_predictions(smoke):
                                atol=1e-6)
 
 
+@pytest.mark.experiment
 def test_replay_writes_predictions_and_a_gif(smoke, tmp_path):
     cfg, _ = smoke
     rcfg = replay.Config(bundle=str(cfg.out_dir / "bundles" / "intel_GRU3_VO"),

@@ -50,6 +50,7 @@ def test_within_tolerance_and_missing_metrics():
     assert problems and all("only in the committed run" in p for p in problems)
 
 
+@pytest.mark.experiment
 def test_moving_sensor_smoke_reproduces_its_reference(tmp_path, smoke_ckpt_root):
     """The smoke preset, rerun here, matches the reference committed under tests/."""
     from experiments import moving_sensor

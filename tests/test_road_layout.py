@@ -10,6 +10,7 @@ import pytest
 from experiments import reproduce, results, road_layout
 
 
+@pytest.mark.experiment
 def test_road_layout_smoke_writes_spec_results(tmp_path):
     _, cfg = road_layout.PRESETS["smoke"]
     cfg = dataclasses.replace(cfg, models=("DynamicKernels",),

@@ -24,6 +24,7 @@ def smoke(tmp_path_factory, smoke_ckpt_root):
     return cfg, semantics.main(cfg), root
 
 
+@pytest.mark.experiment
 def test_smoke_writes_spec_results(smoke):
     cfg, record, root = smoke
     out = root / "r/semantics/smoke"

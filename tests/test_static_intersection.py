@@ -26,6 +26,7 @@ def smoke(tmp_path_factory, smoke_ckpt_root):
     return cfg, si_exp.main(cfg), root
 
 
+@pytest.mark.experiment
 def test_smoke_writes_spec_results(smoke):
     cfg, record, root = smoke
     on_disk = json.loads((root / "r/static_intersection/smoke/metrics.json").read_text())
@@ -58,6 +59,7 @@ def test_smoke_writes_spec_results(smoke):
     assert record["model_free_tuning"]["tuned_on"].endswith("training sequences")
 
 
+@pytest.mark.experiment
 def test_smoke_figures_and_restore(smoke):
     cfg, record, root = smoke
     pngs = sorted(p.name for p in (root / "r/static_intersection/smoke").glob("*.png"))
