@@ -103,7 +103,7 @@ def test_sequence_loss_is_finite_and_differentiable():
     obs = _obs(jax.random.key(8), (2,), t=6)
     batch = {"visibility": obs[..., 0], "occupancy": obs[..., 1], "shown": jnp.arange(6) < 3,
              "ego": jnp.zeros((2, 6, 3))}
-    loss, grads = jax.value_and_grad(lambda p: dt.sequence_loss(cfg, p, batch)[0])(params)
+    loss, grads = jax.jit(jax.value_and_grad(lambda p: dt.sequence_loss(cfg, p, batch)[0]))(params)
     # The loss is the BCE of the filter run on the blanked inputs, over the visible cells of
     # every frame (blanked ones included), computed here by hand in float64.
     blanked = dt.blank_inputs(obs, batch["shown"])
@@ -211,7 +211,7 @@ def test_pytorch_reference_has_the_same_parameters_loss_and_gradients(name):
     obs = _obs(jax.random.key(14), (2,), t=5)
     batch = {"visibility": obs[..., 0], "occupancy": obs[..., 1], "shown": jnp.arange(5) < 3,
              "ego": jax.random.normal(jax.random.key(15), (2, 5, 3)) * jnp.array([[[0.5, 0.5, 0.2]]])}
-    loss, grads = jax.value_and_grad(lambda p: dt.sequence_loss(cfg, p, batch)[0])(params)
+    loss, grads = jax.jit(jax.value_and_grad(lambda p: dt.sequence_loss(cfg, p, batch)[0]))(params)
     model = tr.from_dtrack(cfg, params)
     torch_loss = tr.sequence_loss(model, tr.to_torch_batch(batch))
     torch_loss.backward()

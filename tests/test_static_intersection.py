@@ -145,6 +145,7 @@ def test_long_preset_continues_quick_trajectory():
     assert si_exp.RNNS == ("RNN16_encoder", "RNN48_encoder", "RNN48", "RNN48_split")
 
 
+@pytest.mark.experiment  # builds the smoke preset's datasets, as its smoke run does
 def test_recording_is_one_continuous_scene_cut_into_sequences():
     """Consecutive sequences of a recording join like consecutive frames (the same agents one
     step on), unlike independent sequences; the recording is none of the tracker's sequences."""
