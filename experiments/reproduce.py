@@ -106,6 +106,12 @@ def main(argv: list[str] | None = None) -> int:
                         help="compare this metrics.json instead of rerunning (one experiment)")
     parser.add_argument("--scratch", default=None, help="scratch folder (default: a temp dir)")
     args = parser.parse_args(argv)
+    if args.scratch and not args.fresh:  # a reproduction starts from empty folders
+        for experiment in args.experiments:
+            used = pathlib.Path(args.scratch) / experiment
+            if used.exists() and any(used.iterdir()):
+                parser.error(f"--scratch: {used} is not empty, so its checkpoints would be "
+                             f"restored instead of trained; give a new folder or remove it")
     failed = False
     for experiment in args.experiments:
         committed_path = pathlib.Path(args.results) / experiment / args.preset / "metrics.json"

@@ -61,3 +61,11 @@ def test_moving_sensor_smoke_reproduces_its_reference(tmp_path, smoke_ckpt_root)
     fresh = moving_sensor.main(cfg)
     reference = pathlib.Path(__file__).parent / "smoke_reference" / "moving_sensor.json"
     assert reproduce.compare(json.loads(reference.read_text()), fresh) == []
+
+
+def test_a_used_scratch_folder_is_refused(tmp_path, capsys):
+    (tmp_path / "moving_sensor" / "checkpoints").mkdir(parents=True)
+    with pytest.raises(SystemExit):
+        reproduce.main(["moving_sensor", "--scratch", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert f"--scratch: {tmp_path / 'moving_sensor'} is not empty" in err
