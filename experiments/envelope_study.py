@@ -11,6 +11,7 @@ from typing import Literal
 import gpenv
 from gpenv import envelope
 from gpenv.envelope import RouteData
+from sims.cache import cache_root
 from sims.teach_repeat.collect import CollectConfig
 from sims.teach_repeat.localiser import LocaliserConfig
 from sims.teach_repeat.renderer import Camera
@@ -20,7 +21,7 @@ from sims.teach_repeat.renderer import Camera
 class StudyFields:
     """Park, runs, vocabulary, GP and cost-map settings (the CLI flags of both experiments)."""
 
-    cache_dir: Path | None = Path("~/.cache/predictive-sensing/teach_repeat")  # renders; None: no cache
+    cache_dir: Path | None = cache_root() / "teach_repeat"  # renders; None: no cache
     seed: int = 0  # appearance, controller, noise and GP-restart seed
     world_seed: int = 0  # layout and textures of the park
     image_width: int = 640  # pixels

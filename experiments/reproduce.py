@@ -14,8 +14,11 @@ paths are not compared. Exits 1 and names every metric outside its tolerance.
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import importlib
 import json
 import math
+import os
 import pathlib
 import re
 import subprocess
@@ -87,11 +90,20 @@ def compare(committed: dict, fresh: dict) -> list[str]:
 
 
 def rerun(experiment: str, preset: str, scratch: pathlib.Path) -> pathlib.Path:
-    """Run `python -m experiments.<experiment> <preset>` into `scratch`; its metrics.json."""
+    """Run `python -m experiments.<experiment> <preset>` into `scratch`; its metrics.json.
+
+    Results, checkpoints (where the experiment has `--ckpt-root`) and every cache the run
+    reads (`PREDICTIVE_SENSING_CACHE`: renders, map extracts, traffic, compiled programs) live in
+    `scratch`, so nothing from an earlier run on this machine is reused."""
     cmd = [sys.executable, "-m", f"experiments.{experiment}", preset, "--out",
-           str(scratch / "results"), "--ckpt-root", str(scratch / "checkpoints")]
+           str(scratch / "results")]
+    fields = {f.name for f in dataclasses.fields(
+        importlib.import_module(f"experiments.{experiment}").Config)}
+    if "ckpt_root" in fields:
+        cmd += ["--ckpt-root", str(scratch / "checkpoints")]
+    env = {**os.environ, "PREDICTIVE_SENSING_CACHE": str(scratch / "cache")}
     print("running:", " ".join(cmd[1:]), flush=True)
-    subprocess.run(cmd, cwd=ROOT, check=True)
+    subprocess.run(cmd, cwd=ROOT, check=True, env=env)
     return scratch / "results" / experiment / preset / "metrics.json"
 
 

@@ -331,7 +331,8 @@ def test_copied_checkpoint_folder_refuses_another_run(tmp_path):
 
 
 def test_no_validation_sequences_reach_fit_as_n_val_0(monkeypatch):
-    """`--n-val 0`: materialise() of no keys is {}, which used to be a KeyError 'ego'."""
+    """`--n-val 0`: materialise() of no keys is {}, and training runs without validation
+    sequences instead of failing on a missing 'ego' field."""
     seen = {}
     monkeypatch.setattr(train, "fit", lambda *a, **kw: seen.update(n_val=a[4], **kw))
     tracking.train_tracker(TINY, jax.random.key(0), TINY_DATA["train"], {}, TINY_SHOWN,

@@ -69,3 +69,17 @@ def test_a_used_scratch_folder_is_refused(tmp_path, capsys):
         reproduce.main(["moving_sensor", "--scratch", str(tmp_path)])
     err = capsys.readouterr().err
     assert f"--scratch: {tmp_path / 'moving_sensor'} is not empty" in err
+
+
+@pytest.mark.parametrize("experiment, has_ckpt_root", [("localisation", False),
+                                                        ("planning", True)])
+def test_rerun_passes_only_the_experiments_flags_and_a_scratch_cache(
+        tmp_path, monkeypatch, experiment, has_ckpt_root):
+    seen = {}
+    monkeypatch.setattr(reproduce.subprocess, "run",
+                        lambda cmd, **kw: seen.update(cmd=cmd, env=kw["env"]))
+    out = reproduce.rerun(experiment, "quick", tmp_path)
+    assert out == tmp_path / "results" / experiment / "quick" / "metrics.json"
+    assert seen["cmd"][1:5] == ["-m", f"experiments.{experiment}", "quick", "--out"]
+    assert ("--ckpt-root" in seen["cmd"]) == has_ckpt_root
+    assert seen["env"]["PREDICTIVE_SENSING_CACHE"] == str(tmp_path / "cache")
