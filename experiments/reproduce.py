@@ -31,6 +31,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 TOLERANCES: list[tuple[str, float]] = [
     (r"(^|/)(runtime_s|command|package_version|config|commands|runtimes_s)(/|$)", math.inf),
     (r"(_s|_ms|wall|time|timing|seconds|per_s|speedup|ratio|fraction|compile)", math.inf),
+    (r"(^|/)vo_minus(/|$)", 0.02),  # a trained model's F1 minus a baseline's: trained
     (r"(^|/)(last_observed|last_observed_warped|model_free_tracker)(/|$)", 1e-4),
     (r"(^|/)training/", math.inf),  # per-run summaries: steps and losses of the trajectory
     (r".", 0.02),

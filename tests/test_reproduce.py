@@ -83,3 +83,8 @@ def test_rerun_passes_only_the_experiments_flags_and_a_scratch_cache(
     assert seen["cmd"][1:5] == ["-m", f"experiments.{experiment}", "quick", "--out"]
     assert ("--ckpt-root" in seen["cmd"]) == has_ckpt_root
     assert seen["env"]["PREDICTIVE_SENSING_CACHE"] == str(tmp_path / "cache")
+
+
+def test_a_trained_model_minus_a_baseline_gets_the_trained_tolerance():
+    assert reproduce.tolerance("tables/vo_minus/intel/last_observed/h4_mean") == 0.02
+    assert reproduce.tolerance("tables/blanked_mean_f1/intel/last_observed") == 1e-4
