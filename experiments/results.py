@@ -9,8 +9,8 @@ import dataclasses
 import importlib.metadata
 import json
 import math
-import pathlib
 import os
+import pathlib
 import shlex
 import sys
 from typing import Any, Mapping, TypeVar
@@ -40,7 +40,9 @@ def command_line() -> str:
 
 
 def json_safe(x: Any) -> Any:
-    """JSON-safe values: numpy to Python, NaN/inf to None (JSON has no NaN)."""
+    """JSON-safe values: numpy to Python, paths to strings, NaN/inf to None (JSON has no NaN)."""
+    if isinstance(x, os.PathLike):
+        return os.fspath(x)
     if isinstance(x, Mapping):
         return {str(k): json_safe(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):

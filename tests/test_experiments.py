@@ -1,4 +1,5 @@
 """End-to-end smoke runs of the experiment CLIs: the results format of docs/results_format.md."""
+import dataclasses
 import json
 
 import numpy as np
@@ -57,6 +58,16 @@ def test_non_finite_values_are_written_as_json_null(tmp_path):
                                                               [False, True])})
     rec = json.loads(path.read_text())
     assert rec["curves"]["a/b"]["f1_mean"] == [0.5, None]  # NaN is not valid JSON
+
+
+def test_a_config_with_path_fields_is_written_as_strings(tmp_path):
+    """Path fields (planning's --render-cache, as tyro parses it) go to JSON as their text."""
+    from experiments import planning
+    _, cfg = planning.PRESETS["quick"]
+    cfg = dataclasses.replace(cfg, render_cache=tmp_path / "renders")
+    path = results.write_metrics(tmp_path, experiment="x", preset="p", seeds=[0], runtime_s=1.0,
+                                 config=cfg)
+    assert json.loads(path.read_text())["config"]["render_cache"] == str(tmp_path / "renders")
 
 
 @pytest.mark.parametrize("args,match", [

@@ -20,7 +20,7 @@ def smoke(tmp_path_factory):
     root = tmp_path_factory.mktemp("planning")
     _, cfg = planning.PRESETS["smoke"]
     cfg = dataclasses.replace(cfg, out=str(root / "results"), ckpt_root=str(root / "ckpt"),
-                              render_cache=str(root / "renders"))
+                              render_cache=root / "renders")  # a Path, as the CLI parses it
     return cfg, planning.main(cfg)
 
 
