@@ -3,7 +3,7 @@ with space-time A* over a cost volume from what it predicts, in the crossing wor
 objects cross its route; paths that stay where the robot will still localise, in the rendered
 teach-and-repeat park; and how far a deep ensemble of trackers can be trusted (calibration).
 
-    python -m experiments.planning            # 'quick' preset (about 40 min on 2 CPU cores)
+    python -m experiments.planning            # 'quick' preset (about 25 min on 2 CPU cores)
     python -m experiments.planning smoke      # under a minute: tiny model, 2 episodes, tiny renders
     python -m experiments.planning paper      # GRU3 16 maps 7x7, K = 5, 300 episodes (GPU advised)
     python -m experiments.planning quick --no-envelope --episodes 100   # override any field
@@ -168,7 +168,7 @@ PRESETS = {
                      steps=2, batch_size=2, eval_every=2, ckpt_every=2, episodes=2,
                      max_steps=20, horizon=4, progress=False, envelope_preset="smoke",
                      envelope_offsets=(-1.0, 0.0, 1.0))),
-    "quick": ("Default, about 40 min on 2 CPU cores (24 training): GRU3 8 maps 5x5, K = 4 (about "
+    "quick": ("Default, about 25 min on 2 CPU cores (12 training): GRU3 8 maps 5x5, K = 4 (about "
               "3-4 s per training step on one core), Adam, 40 episodes per planner.",
               Config(preset="quick", n_train=240, n_val=32, n_test=48, seq_len=16, shown=8,
                      steps=250, batch_size=4, optimizer="adam", learning_rate=3e-3,
