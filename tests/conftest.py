@@ -12,6 +12,13 @@ process of the session shares JAX's persistent compilation cache in
 `PREDICTIVE_SENSING_TEST_CACHE` (default `~/.cache/predictive-sensing/jax-tests`, apart from
 the CLIs' own cache). A cached program is the compiled program, so no value changes.
 
+Compilation speed: the default suite compiles with LLVM at optimisation level 1
+(`--xla_backend_optimization_level=1` in `XLA_FLAGS`, for the workers and their subprocesses),
+which compiles about a third faster than the default level 2. Values then differ from level 2
+by float rounding (up to about 1e-10 on the tests' gradients), inside every test's tolerance.
+The experiment tier (`-m experiment`, `--slow`) compares smoke runs with committed reference
+metrics, so it keeps the default level; so does an `XLA_FLAGS` that sets the level itself.
+
 Scheduling: the test files run one per worker at a time (`--dist loadgroup`, one group per
 file), except the files whose experiment smoke runs share trained trackers through
 `smoke_ckpt_root`: they form one group, so they run on one worker and restore each other's
@@ -44,6 +51,19 @@ def smoke_ckpt_root(tmp_path_factory):
     restores them instead of training them again. Checkpoints are keyed by their run settings
     (dtrack.train refuses a mismatched one), so sharing changes no result."""
     return tmp_path_factory.mktemp("smoke_ckpt")
+
+
+_FAST_COMPILE = "--xla_backend_optimization_level=1"
+
+
+def pytest_configure(config):
+    # Before any test creates JAX's backend, which reads XLA_FLAGS (importing jax does not).
+    flags = os.environ.get("XLA_FLAGS", "")
+    expression = config.getoption("-m") or ""
+    if (config.getoption("--slow") or "experiment" in expression
+            or "xla_backend_optimization_level" in flags):
+        return
+    os.environ["XLA_FLAGS"] = f"{flags} {_FAST_COMPILE}".strip()
 
 
 # ----------------------------------------------------------------------------- slow tests, faults
