@@ -19,6 +19,7 @@ import json
 import pathlib
 import time
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -70,9 +71,7 @@ class Config(tracking.TrainingFields):
     yaw_bin: float = 10.0
     """Width of the yaw-rate bins, deg/s (Fig 5.19)."""
 
-    @property
-    def out_dir(self) -> pathlib.Path:
-        return pathlib.Path(self.out) / EXPERIMENT / self.preset
+    experiment: ClassVar[str] = EXPERIMENT
 
     @property
     def shown_mask(self) -> np.ndarray:

@@ -19,6 +19,7 @@ import json
 import pathlib
 import time
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -63,13 +64,8 @@ class Config(tracking.TrainingFields):
 
     def __post_init__(self):
         super().__post_init__()
-        for name in ("n_train", "n_test", "seq_len", "features"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got "
-                                 f"{getattr(self, name)}")
-        if not 1 <= self.shown < self.seq_len:
-            raise ValueError(f"--shown must be in [1, seq_len - 1] = [1, {self.seq_len - 1}], "
-                             f"got {self.shown}")
+        tracking.require_counts(self, ("n_train", "n_test", "seq_len", "features"))
+        tracking.require_shown(self)
         if self.kernel % 2 == 0:
             raise ValueError(f"--kernel must be odd, got {self.kernel}")
         if set(self.datasets) - {1, 2} or not self.datasets:
@@ -78,9 +74,7 @@ class Config(tracking.TrainingFields):
         if unknown:
             raise ValueError(f"--models has unknown names {sorted(unknown)}; known: {dt.NAMES}")
 
-    @property
-    def out_dir(self) -> pathlib.Path:
-        return pathlib.Path(self.out) / EXPERIMENT / self.preset
+    experiment: ClassVar[str] = EXPERIMENT
 
     @property
     def shown_mask(self) -> np.ndarray:

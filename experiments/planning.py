@@ -27,6 +27,7 @@ import json
 import pathlib
 import time
 from dataclasses import dataclass
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -119,9 +120,7 @@ class Config(tracking.TrainingFields):
         for name in ("n_train", "n_test", "members", "episodes", "max_steps", "horizon"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{tracking.flag(name)} must be >= 1, got {getattr(self, name)}")
-        if not 1 <= self.shown < self.seq_len:
-            raise ValueError(f"--shown must be in [1, seq_len - 1] = [1, {self.seq_len - 1}], "
-                             f"got {self.shown}")
+        tracking.require_shown(self)
         if self.envelope_preset not in study.SETTINGS:
             raise ValueError(f"--envelope-preset must be one of "
                              f"{sorted(study.SETTINGS)}, "
@@ -130,9 +129,7 @@ class Config(tracking.TrainingFields):
             raise ValueError(f"--route-half must keep the goal inside the grid: 1 < route_half "
                              f"< {(self.grid_size - 2) / 2}, got {self.route_half}")
 
-    @property
-    def out_dir(self) -> pathlib.Path:
-        return pathlib.Path(self.out) / EXPERIMENT / self.preset
+    experiment: ClassVar[str] = EXPERIMENT
 
     @property
     def shown_mask(self) -> np.ndarray:

@@ -19,6 +19,7 @@ import json
 import pathlib
 import time
 from dataclasses import dataclass
+from typing import ClassVar
 
 import jax
 import numpy as np
@@ -79,13 +80,9 @@ class Config(tracking.TrainingFields):
 
     def __post_init__(self):
         super().__post_init__()
-        for name in ("height", "width", "seq_len", "train_stride", "test_stride", "features"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got "
-                                 f"{getattr(self, name)}")
-        if not 1 <= self.shown < self.seq_len:
-            raise ValueError(f"--shown must be in [1, seq_len - 1] = [1, {self.seq_len - 1}], "
-                             f"got {self.shown}")
+        tracking.require_counts(self, ("height", "width", "seq_len", "train_stride", "test_stride",
+                                       "features"))
+        tracking.require_shown(self)
         if not (0 < self.val_fraction < 1 and 0 < self.test_fraction < 1
                 and self.val_fraction + self.test_fraction < 0.9):
             raise ValueError(f"--val-fraction and --test-fraction must be in (0, 1) and leave at "
@@ -105,9 +102,7 @@ class Config(tracking.TrainingFields):
             raise ValueError(f"--first must be >= 3 * seq_len = {3 * self.seq_len}, got "
                              f"{self.first}")
 
-    @property
-    def out_dir(self) -> pathlib.Path:
-        return pathlib.Path(self.out) / EXPERIMENT / self.preset
+    experiment: ClassVar[str] = EXPERIMENT
 
     @property
     def shown_mask(self) -> np.ndarray:

@@ -28,6 +28,7 @@ import json
 import pathlib
 import time
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -97,11 +98,8 @@ class Config(tracking.TrainingFields):
 
     def __post_init__(self):
         super().__post_init__()
-        for name in ("n_train", "n_val", "n_test", "n_train_eval", "features", "shown",
-                     "blanked"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got "
-                                 f"{getattr(self, name)}")
+        tracking.require_counts(self, ("n_train", "n_val", "n_test", "n_train_eval", "features",
+                                       "shown", "blanked"))
         if self.seq_len < self.shown + self.blanked:
             raise ValueError(f"--seq-len must hold one period, >= {self.shown + self.blanked}")
         if "osm" in self.layouts:
@@ -119,9 +117,7 @@ class Config(tracking.TrainingFields):
         if bad:
             raise ValueError(f"--examples must name test layouts, got {sorted(bad)}")
 
-    @property
-    def out_dir(self) -> pathlib.Path:
-        return pathlib.Path(self.out) / EXPERIMENT / self.preset
+    experiment: ClassVar[str] = EXPERIMENT
 
     @property
     def shown_mask(self) -> np.ndarray:

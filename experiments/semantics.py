@@ -23,6 +23,7 @@ import json
 import pathlib
 import time
 from dataclasses import dataclass
+from typing import ClassVar
 
 import jax
 import numpy as np
@@ -109,11 +110,9 @@ class Config(tracking.OptimiserFields):
 
     def __post_init__(self):
         super().__post_init__()
-        for name in ("n_label_train", "n_label_val", "n_label_test", "patience", "ms_n_train",
-                     "ms_n_val", "ms_n_test", "ms_steps", "ms_batch_size"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got "
-                                 f"{getattr(self, name)}")
+        tracking.require_counts(self, ("n_label_train", "n_label_val", "n_label_test", "patience",
+                                       "ms_n_train", "ms_n_val", "ms_n_test", "ms_steps",
+                                       "ms_batch_size"))
         if not self.untrained_seeds or len(set(self.untrained_seeds)) != len(self.untrained_seeds):
             raise ValueError(f"--untrained-seeds must be one or more distinct integers, got "
                              f"{list(self.untrained_seeds)}")
@@ -124,9 +123,7 @@ class Config(tracking.OptimiserFields):
             if not name or "/" in name:
                 raise ValueError(f"{flag} must name a preset, got {name!r}")
 
-    @property
-    def out_dir(self) -> pathlib.Path:
-        return pathlib.Path(self.out) / EXPERIMENT / self.preset
+    experiment: ClassVar[str] = EXPERIMENT
 
 
 PRESETS = {

@@ -29,6 +29,7 @@ import json
 import pathlib
 import time
 from dataclasses import dataclass
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -108,14 +109,9 @@ class Config(tracking.TrainingFields):
 
     def __post_init__(self):
         super().__post_init__()
-        for name in ("grid_size", "n_train", "n_val", "n_test", "seq_len", "blanked", "n_tune",
-                     "static_map_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got "
-                                 f"{getattr(self, name)}")
-        if not 1 <= self.shown < self.seq_len:
-            raise ValueError(f"--shown must be in [1, seq_len - 1] = [1, {self.seq_len - 1}], "
-                             f"got {self.shown}")
+        tracking.require_counts(self, ("grid_size", "n_train", "n_val", "n_test", "seq_len",
+                                       "blanked", "n_tune", "static_map_steps"))
+        tracking.require_shown(self)
         for name in ("rnn_steps", "rnn_patience"):
             if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1 or None, got "
@@ -139,9 +135,7 @@ class Config(tracking.TrainingFields):
         return dataclasses.replace(self, steps=self.rnn_steps or self.steps,
                                    patience=self.rnn_patience or self.patience)
 
-    @property
-    def out_dir(self) -> pathlib.Path:
-        return pathlib.Path(self.out) / EXPERIMENT / self.preset
+    experiment: ClassVar[str] = EXPERIMENT
 
     @property
     def shown_mask(self) -> np.ndarray:

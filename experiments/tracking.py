@@ -15,7 +15,7 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -63,12 +63,17 @@ class OptimiserFields:
     process_id: int | None = None
     """Multi-host training: this process's index, 0 to num_processes - 1 (or JAX_PROCESS_ID)."""
 
+    experiment: ClassVar[str] = ""
+    """The experiment's name (its module's `EXPERIMENT`), set by each `Config`."""
+
+    @property
+    def out_dir(self) -> pathlib.Path:
+        """<out>/<experiment>/<preset>/: where the experiment writes its results."""
+        return pathlib.Path(self.out) / self.experiment / self.preset
+
     def __post_init__(self):
         distributed_settings(self)  # the flags' values, checked at parse time
-        for name in ("steps", "batch_size", "eval_every", "ckpt_every"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got "
-                                 f"{getattr(self, name)}")
+        require_counts(self, ("steps", "batch_size", "eval_every", "ckpt_every"))
         try:  # every TrainConfig check, at parse time and under the flag's name
             self.optimiser_config()
         except ValueError as err:
@@ -168,6 +173,20 @@ def require_examples(name: str, n: int, batch: int, batch_name: str = "--batch-s
     if n < batch:
         raise ValueError(f"{name} ({n}) must be >= {batch_name} ({batch}): one step needs a "
                          f"full batch of training sequences")
+
+
+def require_counts(cfg, names: tuple[str, ...]) -> None:
+    """ValueError naming the flag where one of `cfg`'s count fields `names` is below 1."""
+    for name in names:
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"{flag(name)} must be >= 1, got {getattr(cfg, name)}")
+
+
+def require_shown(cfg) -> None:
+    """ValueError unless `cfg.shown` frames leave at least one of `cfg.seq_len` blanked."""
+    if not 1 <= cfg.shown < cfg.seq_len:
+        raise ValueError(f"--shown must be in [1, seq_len - 1] = [1, {cfg.seq_len - 1}], "
+                         f"got {cfg.shown}")
 
 
 @dataclass(frozen=True)
