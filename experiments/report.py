@@ -123,9 +123,17 @@ def table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines)
 
 
+LOCATION_FLAGS = ("--out", "--ckpt-root")
+"""Flags that only say where a run writes its results and checkpoints (`experiments.reproduce`
+points them at a scratch folder); they change no number, so the tables leave them out."""
+
+
 def command_of(m: dict) -> str:
-    """The metrics.json command, with an interpreter path (`.venv/bin/python`) shown as `python`."""
-    return re.sub(r"^\S*/python3?(?= )", "python", str(m.get("command", "?")))
+    """The metrics.json command as a reader retypes it: an interpreter path (`.venv/bin/python`)
+    shown as `python`, and the `LOCATION_FLAGS` with their folders left out."""
+    command = re.sub(r"^\S*/python3?(?= )", "python", str(m.get("command", "?")))
+    flags = "|".join(map(re.escape, LOCATION_FLAGS))
+    return re.sub(rf" (?:{flags})(?:=| )\S+", "", command)
 
 
 def command_line(m: dict, path: str) -> str:

@@ -38,6 +38,13 @@ def test_report_check_names_a_stale_table(tmp_path):
     assert report.check(tmp_path) == []
 
 
+def test_table_commands_leave_out_only_the_folders_a_run_writes_to():
+    m = {"command": "/w/.venv/bin/python -m experiments.static_intersection quick --out /tmp/s/r "
+                    "--ckpt-root=/tmp/s/c --models RNN48 --outline 2"}
+    assert report.command_of(m) == ("python -m experiments.static_intersection quick "
+                                    "--models RNN48 --outline 2")
+
+
 def test_report_survives_absent_curves_and_keys(monkeypatch):
     fake = {"command": "python -m experiments.moving_sensor",
             "curves": {"dataset1/GRU3_VO": {"f1_mean": [1.0, 0.5], "f1_std": [0.0, 0.1],
