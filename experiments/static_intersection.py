@@ -98,6 +98,9 @@ class Config(tracking.TrainingFields):
     200 steps: shown-frame F1 0.45-0.92 against 0.98-0.99), so `quick` gives them 1500."""
     rnn_patience: int | None = None
     """Early-stopping patience (validations) of the sigmoid RNNs; None = `patience`."""
+    model_steps: tuple[str, ...] = ()
+    """Step budgets of single models as NAME=STEPS, over `rnn_steps` and `steps`
+    (`--model-steps RNN16_encoder=3000`): one model trained on without retraining the others."""
     ideal_junction: bool = False
     """Simulate `sims.intersection.IntersectionParams.ideal()`: one size and speed range per
     class and an ideal laser (the junction before per-agent sizes, runners, slow cyclists and
@@ -116,6 +119,7 @@ class Config(tracking.TrainingFields):
             if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1 or None, got "
                                  f"{getattr(self, name)}")
+        self.step_budgets  # raises on a malformed --model-steps entry
         if not self.cell_size > 0:
             raise ValueError(f"--cell-size must be > 0, got {self.cell_size}")
         if not self.blanked_mask.any():
@@ -128,14 +132,30 @@ class Config(tracking.TrainingFields):
 
     def model_config(self, name: str) -> "Config":
         """The config model `name` trains under: `rnn_steps` / `rnn_patience` replace `steps` /
-        `patience` for the sigmoid RNNs (RNNS); every other field, the seeds and optimiser among
-        them, is shared, so a budget only decides where one trajectory stops."""
-        if name not in RNNS:
+        `patience` for the sigmoid RNNs (RNNS), and a `model_steps` entry replaces the step
+        budget of its model; every other field, the seeds and optimiser among them, is shared,
+        so a budget only decides where one trajectory stops."""
+        steps, patience = self.steps, self.patience
+        if name in RNNS:
+            steps, patience = self.rnn_steps or steps, self.rnn_patience or patience
+        steps = self.step_budgets.get(name, steps)
+        if (steps, patience) == (self.steps, self.patience):
             return self
-        return dataclasses.replace(self, steps=self.rnn_steps or self.steps,
-                                   patience=self.rnn_patience or self.patience)
+        return dataclasses.replace(self, steps=steps, patience=patience)
 
     experiment: ClassVar[str] = EXPERIMENT
+
+    @property
+    def step_budgets(self) -> dict[str, int]:
+        """`model_steps` as {model: steps}."""
+        budgets = {}
+        for entry in self.model_steps:
+            name, _, steps = entry.partition("=")
+            if name not in ARCHITECTURES or not steps.isdigit() or int(steps) < 1:
+                raise ValueError(f"--model-steps entries must be NAME=STEPS with a Fig 4.8 name "
+                                 f"and STEPS >= 1, got {entry!r}; names: {list(ARCHITECTURES)}")
+            budgets[name] = int(steps)
+        return budgets
 
     @property
     def shown_mask(self) -> np.ndarray:

@@ -100,6 +100,8 @@ def test_horizon_and_schedule():
     (["smoke", "--cell-size", "0"], "--cell-size must be > 0"),
     (["smoke", "--models", "GRU3_VO"], "--models must be a non-empty subset"),
     (["smoke", "--rnn-steps", "0"], "--rnn-steps must be >= 1 or None, got 0"),
+    (["smoke", "--model-steps", "RNN16=9"], "--model-steps entries must be NAME=STEPS .* 'RNN16=9'"),
+    (["smoke", "--model-steps", "RNN48=0"], "--model-steps entries must be NAME=STEPS .* 'RNN48=0'"),
 ])
 def test_cli_rejects_bad_values(args, match, capsys):
     with pytest.raises(SystemExit) as exit_info:
@@ -143,6 +145,21 @@ def test_long_preset_continues_quick_trajectory():
         same = quick.model_config(name).train_config(0) == conv.model_config(name).train_config(0)
         assert same == (name in si_exp.RNNS)
     assert si_exp.RNNS == ("RNN16_encoder", "RNN48_encoder", "RNN48", "RNN48_split")
+
+
+def test_model_steps_set_one_models_budget():
+    """quick: 200 steps per GRU, 1500 per sigmoid RNN with its own patience; a `--model-steps`
+    entry replaces one model's budget, whichever it is."""
+    quick = si_exp.PRESETS["quick"][1]
+    budget = {n: (quick.model_config(n).steps, quick.model_config(n).patience)
+              for n in si_exp.ARCHITECTURES}
+    assert {budget[n] for n in si_exp.RNNS} == {(1500, 6)}
+    assert {budget[n] for n in si_exp.ARCHITECTURES if n not in si_exp.RNNS} == {(200, 3)}
+    cfg = results.preset_cli(si_exp.PRESETS, "quick", "doc",
+                             args=["--model-steps", "GRU3_16_ker3=7", "RNN48=9"])
+    assert cfg.model_config("GRU3_16_ker3").steps == 7 and cfg.model_config("RNN48").steps == 9
+    assert cfg.model_config("GRU3_16_ker3").patience == 3  # patience stays the model's own
+    assert cfg.model_config("RNN16_encoder").steps == 1500 and cfg.model_config("GRU3_16_ker5") is cfg
 
 
 @pytest.mark.experiment  # builds the smoke preset's datasets, as its smoke run does
