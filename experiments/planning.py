@@ -117,9 +117,8 @@ class Config(tracking.TrainingFields):
 
     def __post_init__(self):
         super().__post_init__()
-        for name in ("n_train", "n_test", "members", "episodes", "max_steps", "horizon"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{tracking.flag(name)} must be >= 1, got {getattr(self, name)}")
+        tracking.require_counts(self, ("n_train", "n_test", "members", "episodes", "max_steps",
+                                       "horizon"))
         tracking.require_shown(self)
         if self.envelope_preset not in study.SETTINGS:
             raise ValueError(f"--envelope-preset must be one of "

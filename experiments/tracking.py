@@ -210,9 +210,7 @@ class TrainingFields(OptimiserFields):
 
     def __post_init__(self):
         super().__post_init__()
-        for name in ("runs", "jobs"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{flag(name)} must be >= 1, got {getattr(self, name)}")
+        require_counts(self, ("runs", "jobs"))
         for name in ("data_seed", "init_seed"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{flag(name)} must be >= 0, got {getattr(self, name)}")

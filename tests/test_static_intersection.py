@@ -100,8 +100,8 @@ def test_horizon_and_schedule():
     (["smoke", "--cell-size", "0"], "--cell-size must be > 0"),
     (["smoke", "--models", "GRU3_VO"], "--models must be a non-empty subset"),
     (["smoke", "--rnn-steps", "0"], "--rnn-steps must be >= 1 or None, got 0"),
-    (["smoke", "--model-steps", "RNN16=9"], "--model-steps entries must be NAME=STEPS .* 'RNN16=9'"),
-    (["smoke", "--model-steps", "RNN48=0"], "--model-steps entries must be NAME=STEPS .* 'RNN48=0'"),
+    (["smoke", "--model-steps", "RNN16=9"], "--model-steps entries must be NAME=STEPS .*'RNN16=9'"),
+    (["smoke", "--model-steps", "RNN48=0"], "--model-steps entries must be NAME=STEPS .*'RNN48=0'"),
 ])
 def test_cli_rejects_bad_values(args, match, capsys):
     with pytest.raises(SystemExit) as exit_info:
@@ -159,7 +159,8 @@ def test_model_steps_set_one_models_budget():
                              args=["--model-steps", "GRU3_16_ker3=7", "RNN48=9"])
     assert cfg.model_config("GRU3_16_ker3").steps == 7 and cfg.model_config("RNN48").steps == 9
     assert cfg.model_config("GRU3_16_ker3").patience == 3  # patience stays the model's own
-    assert cfg.model_config("RNN16_encoder").steps == 1500 and cfg.model_config("GRU3_16_ker5") is cfg
+    assert cfg.model_config("RNN16_encoder").steps == 1500
+    assert cfg.model_config("GRU3_16_ker5") is cfg
 
 
 @pytest.mark.experiment  # builds the smoke preset's datasets, as its smoke run does
