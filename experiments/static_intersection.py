@@ -189,9 +189,9 @@ class Config(tracking.TrainingFields):
 
 
 _QUICK = Config(preset="quick", grid_size=50, cell_size=0.4, n_train=300, n_val=16, n_test=100,
-                seq_len=20, steps=200, batch_size=2, optimizer="adam", learning_rate=3e-3,
+                seq_len=20, steps=600, batch_size=2, optimizer="adam", learning_rate=3e-3,
                 grad_clip=1.0, eval_every=50, patience=3, ckpt_every=50, n_tune=40,
-                rnn_steps=1500, rnn_patience=6, jobs=2)
+                rnn_steps=1500, rnn_patience=6, model_steps=("RNN16_encoder=3000",), jobs=2)
 PRESETS = {
     "smoke": ("Seconds: a 24 x 24 grid of 0.8 m, 8-frame sequences, two models, a few steps.",
               Config(preset="smoke", models=("RNN16_encoder", "GRU3DilConvBias_16"),
@@ -206,17 +206,17 @@ PRESETS = {
                   "300 steps (at most 1500 steps; 5-60 min per model on 2 CPU cores, hours for "
                   "all twelve: choose --models).",
                   dataclasses.replace(_QUICK, preset="converged", steps=1500, patience=6,
-                                      rnn_steps=None, rnn_patience=None)),
+                                      rnn_steps=None, rnn_patience=None, model_steps=())),
     "long": ("The quick study on the ideal junction trained on to early stopping (at most 1500 "
              "steps; 5-45 min per model on 2 CPU cores, hours for all twelve: choose --models).",
              dataclasses.replace(_QUICK, preset="long", steps=1500, ideal_junction=True,
-                                 rnn_steps=None, rnn_patience=None)),
+                                 rnn_steps=None, rnn_patience=None, model_steps=())),
     "transfer": ("The trackers the semantics study reads (thesis 4.3: pre-trained until "
                  "convergence): quick's junction and schedule, GRU3DilConvBias_48, "
                  "GRU3DilConv_48 and GRU3DilConvBias_16 trained 600 steps (3x quick), "
                  "patience 6; about 20 min on 2 CPU cores.",
                  dataclasses.replace(_QUICK, preset="transfer", models=TRANSFER_MODELS,
-                                     steps=600, patience=6)),
+                                     steps=600, patience=6, model_steps=())),
     "paper": ("Thesis scale: 100 x 100 at 0.2 m, 40 frames (10/10 twice), 65 min train / 10 min "
               "test at 8 Hz, Adagrad 0.01, batch 1, early stopping.",
               Config(preset="paper")),
