@@ -4,16 +4,16 @@ tracking pipeline, tuned on training sequences only, and the last observed state
 Fig 4.8 (a, b, c: F1 mean +-1 std over the 10 blanked steps = 1.25 s), Fig 4.9 (the output with
 no input: the learned static map) and a TP/FP/FN sequence.
 
-    python -m experiments.static_intersection            # 'quick' (about 1 h 40 min on 2 CPU cores)
+    python -m experiments.static_intersection            # 'quick' (about 1 h 45 min on 2 CPU cores)
     python -m experiments.static_intersection smoke      # seconds; used by the tests
     python -m experiments.static_intersection paper      # thesis scale (GPU advised)
     python -m experiments.static_intersection converged --models RNN16_encoder GRU3DilConv_16
 
 `quick` is not the thesis grid: 50 x 50 cells of 0.4 m (the same 20 x 20 m area), 20-frame
-sequences (one 10 shown / 10 blanked period), 300 training sequences, Adam, 200 steps per GRU and
-up to 1500 per sigmoid RNN (they learn to copy their input several times more slowly), two
-models at a time (`--jobs`). `converged` trains every model up to 1500 steps with patience 6;
-`long` does so on the ideal junction (`--ideal-junction`). Costs and deviations:
+sequences (one 10 shown / 10 blanked period), 300 training sequences, Adam, up to 600 steps per
+GRU and 1500 per sigmoid RNN (3000 for the smallest, RNN16_encoder: they learn to copy their
+input several times more slowly), two models at a time (`--jobs`). `converged` trains every
+model up to 1500 steps with patience 6; `long` does so on the ideal junction (`--ideal-junction`). Costs and deviations:
 docs/chapter4.md.
 
 Writes results/static_intersection/<preset>/metrics.json (docs/results_format.md; curves
@@ -100,7 +100,8 @@ class Config(tracking.TrainingFields):
     """Early-stopping patience (validations) of the sigmoid RNNs; None = `patience`."""
     model_steps: tuple[str, ...] = ()
     """Step budgets of single models as NAME=STEPS, over `rnn_steps` and `steps`
-    (`--model-steps RNN16_encoder=3000`): one model trained on without retraining the others."""
+    (`--model-steps RNN16_encoder=3000`, quick's entry): one model trained on without retraining
+    the others."""
     ideal_junction: bool = False
     """Simulate `sims.intersection.IntersectionParams.ideal()`: one size and speed range per
     class and an ideal laser (the junction before per-agent sizes, runners, slow cyclists and
@@ -199,9 +200,9 @@ PRESETS = {
                      shown=4, blanked=4, steps=4, batch_size=2, optimizer="adam",
                      learning_rate=3e-3, eval_every=2, ckpt_every=2, n_tune=2,
                      static_map_steps=3, progress=False, rnn_steps=6)),
-    "quick": ("Default, ~1 h 40 min on 2 cores: 50 x 50 cells of 0.4 m (the thesis area "
-              "at half resolution), one 10/10 period, 300 training sequences, Adam, 200 steps "
-              "per GRU and up to 1500 per sigmoid RNN.", _QUICK),
+    "quick": ("Default, ~1 h 45 min on 2 cores: 50 x 50 cells of 0.4 m (the thesis area "
+              "at half resolution), one 10/10 period, 300 training sequences, Adam, up to 600 "
+              "steps per GRU and 1500 per sigmoid RNN (3000 for RNN16_encoder).", _QUICK),
     "converged": ("The quick study trained on until the validation loss has not improved for "
                   "300 steps (at most 1500 steps; 5-60 min per model on 2 CPU cores, hours for "
                   "all twelve: choose --models).",
@@ -213,8 +214,8 @@ PRESETS = {
                                  rnn_steps=None, rnn_patience=None, model_steps=())),
     "transfer": ("The trackers the semantics study reads (thesis 4.3: pre-trained until "
                  "convergence): quick's junction and schedule, GRU3DilConvBias_48, "
-                 "GRU3DilConv_48 and GRU3DilConvBias_16 trained 600 steps (3x quick), "
-                 "patience 6; about 20 min on 2 CPU cores.",
+                 "GRU3DilConv_48 and GRU3DilConvBias_16 trained up to 600 steps with "
+                 "patience 6 (quick: 3); about 20 min on 2 CPU cores.",
                  dataclasses.replace(_QUICK, preset="transfer", models=TRANSFER_MODELS,
                                      steps=600, patience=6, model_steps=())),
     "paper": ("Thesis scale: 100 x 100 at 0.2 m, 40 frames (10/10 twice), 65 min train / 10 min "

@@ -127,7 +127,8 @@ def test_long_preset_continues_quick_trajectory():
     quick, long = si_exp.PRESETS["quick"][1], si_exp.PRESETS["long"][1]
     diff = {f.name for f in dataclasses.fields(quick)
             if getattr(quick, f.name) != getattr(long, f.name)}
-    assert diff == {"preset", "steps", "ideal_junction", "rnn_steps", "rnn_patience"}
+    assert diff == {"preset", "steps", "ideal_junction", "rnn_steps", "rnn_patience",
+                    "model_steps"}
     assert long.steps > quick.steps and long.rnn_steps is long.rnn_patience is None
     assert long.ideal_junction and not quick.ideal_junction
     tq, tl = quick.train_config(0), long.train_config(0)
@@ -136,25 +137,32 @@ def test_long_preset_continues_quick_trajectory():
     conv = si_exp.PRESETS["converged"][1]
     diff = {f.name for f in dataclasses.fields(quick)
             if getattr(quick, f.name) != getattr(conv, f.name)}
-    assert diff == {"preset", "steps", "patience", "rnn_steps", "rnn_patience"}
+    assert diff == {"preset", "steps", "patience", "rnn_steps", "rnn_patience", "model_steps"}
     assert conv.steps > quick.steps and conv.patience > quick.patience
     tc = conv.train_config(0)
     assert all(getattr(tq, f) == getattr(tc, f) for f in train._TRAJECTORY_FIELDS)
-    # quick's sigmoid RNNs train exactly as converged's (budget and patience too), its GRUs not.
+    # quick's sigmoid RNNs train exactly as converged's (budget and patience too), its GRUs not;
+    # quick's RNN16_encoder continues converged's 1500 steps to 3000.
     for name in si_exp.ARCHITECTURES:
         same = quick.model_config(name).train_config(0) == conv.model_config(name).train_config(0)
-        assert same == (name in si_exp.RNNS)
+        assert same == (name in si_exp.RNNS[1:])
+    tq16, tc16 = (c.model_config("RNN16_encoder").train_config(0) for c in (quick, conv))
+    assert dataclasses.replace(tq16, steps=tc16.steps) == tc16 and tq16.steps > tc16.steps
     assert si_exp.RNNS == ("RNN16_encoder", "RNN48_encoder", "RNN48", "RNN48_split")
 
 
 def test_model_steps_set_one_models_budget():
-    """quick: 200 steps per GRU, 1500 per sigmoid RNN with its own patience; a `--model-steps`
-    entry replaces one model's budget, whichever it is."""
+    """quick: 600 steps per GRU, 1500 per sigmoid RNN with its own patience and 3000 for
+    RNN16_encoder; a `--model-steps` entry replaces one model's budget, whichever it is, and the
+    flag replaces quick's entries."""
     quick = si_exp.PRESETS["quick"][1]
     budget = {n: (quick.model_config(n).steps, quick.model_config(n).patience)
               for n in si_exp.ARCHITECTURES}
-    assert {budget[n] for n in si_exp.RNNS} == {(1500, 6)}
-    assert {budget[n] for n in si_exp.ARCHITECTURES if n not in si_exp.RNNS} == {(200, 3)}
+    assert budget.pop("RNN16_encoder") == (3000, 6)
+    assert {budget[n] for n in si_exp.RNNS[1:]} == {(1500, 6)}
+    assert {budget[n] for n in si_exp.ARCHITECTURES if n not in si_exp.RNNS} == {(600, 3)}
+    for preset in ("converged", "long", "transfer"):  # quick's entry does not leak into these
+        assert si_exp.PRESETS[preset][1].step_budgets == {}
     cfg = results.preset_cli(si_exp.PRESETS, "quick", "doc",
                              args=["--model-steps", "GRU3_16_ker3=7", "RNN48=9"])
     assert cfg.model_config("GRU3_16_ker3").steps == 7 and cfg.model_config("RNN48").steps == 9
