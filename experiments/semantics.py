@@ -56,7 +56,8 @@ class Config(tracking.OptimiserFields):
     trackers: str = "transfer"
     """experiments.static_intersection preset whose trained trackers' bundles are read (that
     command trains them first where a bundle is missing); `transfer` trains the three Table 4.1
-    models 3x longer than `quick`, since the thesis pre-trains them to convergence."""
+    models up to quick's 600 GRU steps with converged's patience, since the thesis pre-trains
+    them to convergence."""
     ms_preset: str = "quick"
     """experiments.moving_sensor preset whose Dataset 2 GRU3_VO bundle is read (5.5; trained
     first where missing)."""
