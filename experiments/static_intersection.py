@@ -4,7 +4,7 @@ tracking pipeline, tuned on training sequences only, and the last observed state
 Fig 4.8 (a, b, c: F1 mean +-1 std over the 10 blanked steps = 1.25 s), Fig 4.9 (the output with
 no input: the learned static map) and a TP/FP/FN sequence.
 
-    python -m experiments.static_intersection            # 'quick' (about 1 h 45 min on 2 CPU cores)
+    python -m experiments.static_intersection            # 'quick' (about 1 h 55 min on 2 CPU cores)
     python -m experiments.static_intersection smoke      # seconds; used by the tests
     python -m experiments.static_intersection paper      # thesis scale (GPU advised)
     python -m experiments.static_intersection converged --models RNN16_encoder GRU3DilConv_16
@@ -200,7 +200,7 @@ PRESETS = {
                      shown=4, blanked=4, steps=4, batch_size=2, optimizer="adam",
                      learning_rate=3e-3, eval_every=2, ckpt_every=2, n_tune=2,
                      static_map_steps=3, progress=False, rnn_steps=6)),
-    "quick": ("Default, ~1 h 45 min on 2 cores: 50 x 50 cells of 0.4 m (the thesis area "
+    "quick": ("Default, ~1 h 55 min on 2 cores: 50 x 50 cells of 0.4 m (the thesis area "
               "at half resolution), one 10/10 period, 300 training sequences, Adam, up to 600 "
               "steps per GRU and 1500 per sigmoid RNN (3000 for RNN16_encoder).", _QUICK),
     "converged": ("The quick study trained on until the validation loss has not improved for "

@@ -119,9 +119,9 @@ def test_an_unknown_tracker_preset_names_the_flag(tmp_path):
         semantics.junction_trackers(cfg)
 
 
-def test_quick_reads_the_transfer_trackers_which_are_quicks_trained_longer():
+def test_quick_reads_the_transfer_trackers_which_are_quicks_with_more_patience():
     """The semantics study reads static_intersection `transfer`: the Table 4.1 models on quick's
-    junction data and schedule, with three times quick's step budget."""
+    junction data, schedule and GRU step budget, with converged's patience."""
     from experiments import static_intersection as si_exp
 
     _, cfg = semantics.PRESETS["quick"]
@@ -129,7 +129,9 @@ def test_quick_reads_the_transfer_trackers_which_are_quicks_trained_longer():
     assert cfg.trackers == "transfer" and transfer.models == semantics.PRETRAINED
     assert si_exp.data_spec(transfer) == si_exp.data_spec(quick)
     assert list(transfer.shown_mask) == list(quick.shown_mask)
-    assert (transfer.steps, transfer.patience) == (3 * quick.steps, 6)
-    assert dataclasses.replace(transfer, preset="quick", models=quick.models, steps=quick.steps,
-                               patience=quick.patience) == quick
+    conv = si_exp.PRESETS["converged"][1]
+    assert (transfer.steps, transfer.patience) == (quick.steps, conv.patience)
+    assert transfer.patience > quick.patience and transfer.step_budgets == {}
+    assert dataclasses.replace(transfer, preset="quick", models=quick.models,
+                               patience=quick.patience, model_steps=quick.model_steps) == quick
     assert semantics.MS_TRACKER == "dataset2_GRU3_VO" and cfg.ms_preset == "quick"
