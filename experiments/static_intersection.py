@@ -13,8 +13,8 @@ no input: the learned static map) and a TP/FP/FN sequence.
 sequences (one 10 shown / 10 blanked period), 300 training sequences, Adam, up to 600 steps per
 GRU and 1500 per sigmoid RNN (3000 for the smallest, RNN16_encoder: they learn to copy their
 input several times more slowly), two models at a time (`--jobs`). `converged` trains every
-model up to 1500 steps with patience 6; `long` does so on the ideal junction (`--ideal-junction`). Costs and deviations:
-docs/chapter4.md.
+model up to 1500 steps with patience 6; `long` does so on the ideal junction
+(`--ideal-junction`). Costs and deviations: docs/chapter4.md.
 
 Writes results/static_intersection/<preset>/metrics.json (docs/results_format.md; curves
 `intersection/<model>`, `intersection/model_free_tracker`, `intersection/last_observed`) and the
