@@ -21,7 +21,8 @@ experiments.moving_sensor on the 45 x 45 grid:
     against the same network in PyTorch eager and under torch.compile
     (experiments.torch_reference), GRU3_VO (8 maps, 5x5, 45 x 45, warp) and GRU3DilConvBias_16
     (100 x 100) at batch 1 and 4, 20 frames; each framework runs in its own subprocess pinned to
-    the same core, and the two alternate step by step; skipped with a message without torch.
+    the same core, and the two alternate step by step; times are medians of 11 steps, speedups
+    the median of the per-step ratios (`paired_ratio`); skipped with a message without torch.
     Both run with glibc keeping freed memory (`experiments.keep_freed_memory`), as the CLIs
     do; a third worker times dtrack with glibc's default (column `keep_freed_memory_speedup`;
     `*_page_faults` are the minor page faults of a step);
@@ -96,8 +97,9 @@ class Config:
     pytorch_rows: tuple[str, ...] = ("gru3vo_45_b1", "gru3vo_45_b4", "dilbias16_100_b1",
                                      "dilbias16_100_b4")
     """Rows of tables vs_pytorch and flop_floor (names of ROWS: model, grid side, batch)."""
-    pytorch_repeats: int = 7
-    """Timed one-thread steps per framework and row (median reported), after one warm-up step."""
+    pytorch_repeats: int = 11
+    """Timed one-thread steps per framework and row, after one warm-up step: medians reported,
+    speedups as the median of the per-repeat ratios."""
     torch_compile: bool = True
     """Also time torch.compile (minutes of compilation per row on a loaded core)."""
     core: int = -1
@@ -473,16 +475,33 @@ _ONE_THREAD = {
 
 
 def _median_times(workers: dict, commands: dict, repeats: int) -> dict:
-    """Median wall and CPU seconds per (worker, command), the workers alternating step by step
-    so that both see the same load on the shared core."""
+    """Median wall and CPU seconds per (worker, command), and the raw wall seconds of each
+    repeat (`steps`). The workers alternate call by call, so that all see the same load on the
+    shared core; every other repeat runs the commands in reverse order, so that two commands
+    next to each other in `commands` stay next to each other in time (see `paired_ratio`)."""
     times = {key: [] for key in commands}
-    for _ in range(repeats):
-        for key, (name, cmd) in commands.items():
+    order = list(commands)
+    for i in range(repeats):
+        for key in (order if i % 2 == 0 else order[::-1]):
+            name, cmd = commands[key]
             times[key].append(workers[name](cmd))
     return {key: {"wall": float(np.median([t["wall"] for t in ts])),
                   "cpu_per_wall": float(sum(t["cpu"] for t in ts) / sum(t["wall"] for t in ts)),
-                  "page_faults": float(np.median([t["faults"] for t in ts]))}
+                  "page_faults": float(np.median([t["faults"] for t in ts])),
+                  "steps": [float(t["wall"]) for t in ts]}
             for key, ts in times.items()}
+
+
+def paired_ratio(slow: list[float], fast: list[float]) -> float:
+    """Median over repeats of `slow[i] / fast[i]`: two steps timed one right after the other see
+    the same speed of the core, which on a shared or power-managed host drifts between levels
+    tens of percent apart within seconds; the median of the per-repeat ratios cancels that
+    drift, where the ratio of the two medians can pick one step's fast level and the other's
+    slow one."""
+    if len(slow) != len(fast) or not slow:
+        raise ValueError(f"paired_ratio: need two equally long, non-empty series, got "
+                         f"{len(slow)} and {len(fast)}")
+    return float(np.median(np.asarray(slow) / np.asarray(fast)))
 
 
 def _row_vs_pytorch(cfg: Config, row: str, core: int, with_torch: bool) -> tuple[dict, dict]:
@@ -496,15 +515,19 @@ def _row_vs_pytorch(cfg: Config, row: str, core: int, with_torch: bool) -> tuple
         workers = {"jax": _Worker({**spec, "framework": "jax"}, core, _ONE_THREAD["jax"], log),
                    "jax_glibc": _Worker({**spec, "framework": "jax", "keep_freed_memory": False},
                                         core, _ONE_THREAD["jax"], log)}
-        commands = {"dtrack": ("jax", "train"), "dtrack_forward": ("jax", "forward"),
-                    "dtrack_glibc_default": ("jax_glibc", "train")}
+        # Each compared pair sits side by side (see _median_times): dtrack's training step
+        # between glibc's default and torch eager, torch.compile's after eager's, and the
+        # forward passes in the same order.
+        train = {"dtrack_glibc_default": ("jax_glibc", "train"), "dtrack": ("jax", "train")}
+        forward = {"dtrack_forward": ("jax", "forward")}
         if with_torch:
             workers["torch"] = _Worker({**spec, "framework": "torch"}, core,
                                        _ONE_THREAD["torch"], log)
             for mode in ("eager", "compiled") if cfg.torch_compile else ("eager",):
                 name = "torch" if mode == "eager" else "compiled"
-                commands[name] = ("torch", f"train/{mode}")
-                commands[f"{name}_forward"] = ("torch", f"forward/{mode}")
+                train[name] = ("torch", f"train/{mode}")
+                forward[f"{name}_forward"] = ("torch", f"forward/{mode}")
+        commands = {**train, **forward}
         times = _median_times(workers, commands, cfg.pytorch_repeats)
         breakdown = workers["jax"]("profile")
         rates = {f"dtrack {k}": v for k, v in workers["jax"]("peak").items()}
@@ -517,24 +540,34 @@ def _row_vs_pytorch(cfg: Config, row: str, core: int, with_torch: bool) -> tuple
 
 
 def _vs_row(times: dict, infos: dict) -> dict:
+    """Table vs_pytorch's row: median seconds per command (`*_s`) and speedups as the median of
+    per-repeat ratios (`paired_ratio`) of commands timed one right after the other."""
     row = {f"{k}_s": v["wall"] for k, v in times.items() if not k.endswith("_forward")}
     row.update({f"{k[:-8]}_forward_s": v["wall"] for k, v in times.items()
                 if k.endswith("_forward")})
     row.update({f"{k}_cpu_per_wall": v["cpu_per_wall"] for k, v in times.items()})
     row.update({f"{k}_page_faults": v["page_faults"] for k, v in times.items()})
+    steps = {k: v["steps"] for k, v in times.items()}
     jx = infos["jax"]
     row.update({"dtrack_compile_s": jx["compile_s"], "dtrack_forward_compile_s":
                 jx["forward_compile_s"], "params": jx["params"], "dtrack_loss": jx["loss"],
                 "threads_dtrack_process": jx["threads"], "core": jx["affinity"],
-                "keep_freed_memory_speedup": row["dtrack_glibc_default_s"] / row["dtrack_s"]})
+                "repeats": len(steps["dtrack"]),
+                "dtrack_step_spread": max(steps["dtrack"]) / min(steps["dtrack"]),
+                "keep_freed_memory_speedup": paired_ratio(steps["dtrack_glibc_default"],
+                                                          steps["dtrack"])})
     if "torch" in infos:
         tc = infos["torch"]
-        row["speedup"] = row["torch_s"] / row["dtrack_s"]
-        row["forward_speedup"] = row["torch_forward_s"] / row["dtrack_forward_s"]
+        row["speedup"] = paired_ratio(steps["torch"], steps["dtrack"])
+        row["forward_speedup"] = paired_ratio(steps["torch_forward"], steps["dtrack_forward"])
+        # The ratio of the medians, as a check on the pairing: far from `speedup` means the
+        # core's speed drifted during the row.
+        row["speedup_of_medians"] = row["torch_s"] / row["dtrack_s"]
         if "compiled_s" in row:
-            row["speedup_vs_compiled"] = row["compiled_s"] / row["dtrack_s"]
-            row["forward_speedup_vs_compiled"] = (row["compiled_forward_s"]
-                                                  / row["dtrack_forward_s"])
+            row["speedup_vs_compiled"] = paired_ratio(steps["compiled"], steps["dtrack"])
+            row["forward_speedup_vs_compiled"] = paired_ratio(steps["compiled_forward"],
+                                                              steps["dtrack_forward"])
+            row["speedup_vs_compiled_of_medians"] = row["compiled_s"] / row["dtrack_s"]
             row.update({"compiled_compile_s": tc["compile_s"],
                         "compiled_forward_compile_s": tc["forward_compile_s"]})
         row.update({"torch_params": tc["params"], "torch_loss": tc["loss"],

@@ -57,3 +57,45 @@ def test_op_kinds_finds_each_convolution_of_a_training_step_once():
     counts = collections.Counter(kinds.values())
     assert counts["forward_conv"] == counts["input_grad_conv"] == counts["weight_grad_conv"] == 6
     assert counts["other"] > 0 and set(counts) == set(bt.BREAKDOWN)
+
+
+def test_paired_ratio_cancels_a_drifting_core_speed():
+    """The core runs at two speeds (step times 1x and 1.5x) and switches between repeats;
+    torch takes 1.3x dtrack's time at either. Once, it switches between dtrack's step and
+    torch's right after it. Each series then has about half its steps at each speed, so the
+    ratio of the medians takes dtrack's slow level and torch's fast one (0.87), while the
+    median of the per-repeat ratios stays at 1.3."""
+    import numpy as np
+
+    level_dtrack = np.array([1.0, 1.0, 1.0, 1.5, 1.5, 1.5, 1.5])
+    level_torch = np.array([1.0, 1.0, 1.0, 1.0, 1.5, 1.5, 1.5])  # the switch in repeat 3
+    dtrack, torch = list(1.0 * level_dtrack), list(1.3 * level_torch)
+    assert np.median(torch) / np.median(dtrack) == pytest.approx(1.3 / 1.5)
+    assert bt.paired_ratio(torch, dtrack) == pytest.approx(1.3)
+    with pytest.raises(ValueError, match="equally long"):
+        bt.paired_ratio([1.0, 2.0], [1.0])
+
+
+def test_median_times_alternates_the_order_so_pairs_stay_adjacent():
+    """Odd repeats run the commands in reverse, so every two neighbours of `commands` are
+    timed one right after the other in each repeat; the medians and the raw series come back
+    per command."""
+    calls = []
+
+    class Fake:
+        def __init__(self, name):
+            self.name = name
+
+        def __call__(self, cmd):
+            calls.append((self.name, cmd))
+            return {"wall": float(len(calls)), "cpu": 1.0, "faults": 0}
+
+    workers = {"a": Fake("a"), "b": Fake("b")}
+    commands = {"x": ("a", "train"), "y": ("b", "train"), "z": ("a", "forward")}
+    times = bt._median_times(workers, commands, 3)
+    assert calls == [("a", "train"), ("b", "train"), ("a", "forward"),
+                     ("a", "forward"), ("b", "train"), ("a", "train"),
+                     ("a", "train"), ("b", "train"), ("a", "forward")]
+    assert times["x"]["steps"] == [1.0, 6.0, 7.0] and times["x"]["wall"] == 6.0
+    assert times["y"]["steps"] == [2.0, 5.0, 8.0]
+    assert times["z"]["steps"] == [3.0, 4.0, 9.0]
