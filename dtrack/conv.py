@@ -26,12 +26,15 @@ rounding; `tests/test_conv.py` checks values and gradients against it.
 from __future__ import annotations
 
 import contextlib
+import os
 from functools import partial
 
 import jax
 import jax.numpy as jnp
 from jax import lax
 from jax.custom_derivatives import SymbolicZero
+
+from dtrack import native
 
 _DN = ("NHWC", "HWIO", "NHWC")
 
@@ -67,6 +70,9 @@ def conv2d_reference(x: jax.Array, w: jax.Array, dilation: int = 1) -> jax.Array
 
 
 def _forward(x: jax.Array, w: jax.Array, dilation: int) -> jax.Array:
+    if (_NATIVE[0] and native.supports(x.shape, w.shape, x.dtype)
+            and jax.default_backend() == "cpu" and native.available()):
+        return native.conv_same(x, w, dilation)
     pad = _padding(w.shape[0], dilation)
     return lax.conv_general_dilated(x, w, (1, 1), (pad, pad), rhs_dilation=(dilation, dilation),
                                     dimension_numbers=_DN)
@@ -89,6 +95,9 @@ def weight_gradient(x: jax.Array, g: jax.Array, k: int, dilation: int,
     """dw[a, b, i, o] = sum_{n,y,x} xpad[n, y + a*d, x + b*d, i] * g[n, y, x, o], `(k, k, C_in,
     C_out)`: 'VALID' convolutions in which the input channels play the batch, the batch the
     input features and the cotangent the (H x W) kernel, so each output position is one tap."""
+    if (_NATIVE[0] and native.supports_gradient(x.shape, g.shape, x.dtype)
+            and jax.default_backend() == "cpu" and native.available()):
+        return native.weight_gradient(x, g, k, dilation)
     pad = _padding(k, dilation)
     xp = jnp.pad(x, ((0, 0), pad, pad, (0, 0)))
     lhs = xp.transpose(3, 1, 2, 0)  # (C_in, H + 2p, W + 2p, N): channels as batch
@@ -170,6 +179,7 @@ def conv2d(x: jax.Array | tuple[jax.Array, ...], w: jax.Array, dilation: int = 1
 
 
 _CUSTOM = [True]  # read at trace time by conv2d and conv2d_one_map
+_NATIVE = [os.environ.get("DTRACK_NATIVE_CONV", "0") == "1"]  # read at trace time by _forward
 
 
 def add_bias(x: jax.Array, *biases: jax.Array | None) -> jax.Array:
@@ -193,6 +203,22 @@ def lax_gradients():
         yield
     finally:
         _CUSTOM[0] = previous
+
+
+@contextlib.contextmanager
+def native_kernels(enabled: bool = True):
+    """Inside this context, `conv2d`'s convolutions with at most 16 maps in and out (forward
+    and input gradient) trace as `dtrack.native.conv_same`, and its weight gradients with at
+    most 32 output maps as `dtrack.native.weight_gradient`, where the kernel is available;
+    else as XLA's. Opt-in (or `DTRACK_NATIVE_CONV=1`): it sums in another order, so values agree
+    with the default to float rounding, not bit for bit. Like `lax_gradients`, it affects what
+    is traced inside it only."""
+    previous = _NATIVE[0]
+    _NATIVE[0] = bool(enabled)
+    try:
+        yield
+    finally:
+        _NATIVE[0] = previous
 
 
 # ----------------------------------------------------------------------------- one output map

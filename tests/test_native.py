@@ -1,0 +1,126 @@
+"""The opt-in native convolution kernel (dtrack.native, used by dtrack.conv.native_kernels):
+values and gradients against XLA's convolution, which shapes it takes, and the fallback where
+it cannot be built. Skipped where the kernel is unavailable (no AVX-512 or no compiler)."""
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dtrack import conv, native
+from dtrack import filter as dt
+from dtrack.configs import with_features
+
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore", RuntimeWarning)
+    AVAILABLE = native.available()
+needs_kernel = pytest.mark.skipif(not AVAILABLE, reason="native kernel unavailable here")
+
+
+def rel(a, b):
+    return float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b)))
+
+
+# (x shape, C_out, k, dilation): odd and even map counts, at most 8 output maps (the paired
+# lanes), 9-16, leading batch dims, dilations, a row shorter than a pixel block.
+CASES = [((2, 11, 13, 10), 7, 5, 1), ((3, 9, 31, 5), 16, 3, 2), ((2, 2, 8, 9, 16), 8, 5, 1),
+         ((1, 12, 12, 3), 13, 7, 1), ((1, 20, 17, 16), 16, 3, 4), ((2, 5, 6, 1), 1, 3, 1)]
+
+
+@needs_kernel
+@pytest.mark.parametrize("shape,c_out,k,d", CASES)
+def test_native_convolution_and_gradients_match_xla(shape, c_out, k, d):
+    x = jax.random.normal(jax.random.key(0), shape)
+    w = jax.random.normal(jax.random.key(1), (k, k, shape[-1], c_out))
+    assert rel(native.conv_same(x, w, d), conv.conv2d_reference(x, w, d)) < 1e-5
+
+    def loss(x, w, f):
+        return jnp.sum(jnp.sin(f(x, w)))
+
+    want = jax.grad(loss, argnums=(0, 1))(x, w, lambda x, w: conv.conv2d_reference(x, w, d))
+    with conv.native_kernels():
+        step = jax.jit(jax.grad(loss, argnums=(0, 1)), static_argnums=2)
+        f = lambda x, w: conv.conv2d((x,), w, d)  # noqa: E731
+        got = step(x, w, f)
+        hlo = step.lower(x, w, f).as_text()
+    assert rel(got[0], want[0]) < 1e-5 and rel(got[1], want[1]) < 1e-5
+    # forward and input gradient on the kernel, and its weight gradient
+    assert hlo.count(native.TARGET) == 2 and hlo.count(native.GRADIENT_TARGET) == 1
+
+
+@needs_kernel
+def test_native_weight_gradient_takes_up_to_32_output_maps_and_any_input_maps():
+    x = jax.random.normal(jax.random.key(0), (2, 14, 15, 33))
+    g = jax.random.normal(jax.random.key(1), (2, 14, 15, 27))
+    assert rel(native.weight_gradient(x, g, 3, 2), conv.weight_gradient(x, g, 3, 2)) < 1e-5
+    with pytest.raises(ValueError, match="at most 32 output maps"):
+        native.weight_gradient(x, jnp.zeros((2, 14, 15, 33)), 3, 1)
+
+
+def test_wide_convolutions_keep_xla_and_default_traces_no_kernel():
+    """More than 16 maps in or out: XLA's convolution (YNNPACK is as fast there); outside
+    `native_kernels()` nothing traces to the kernel."""
+    x = jnp.ones((1, 8, 8, 18))
+    w = jnp.ones((3, 3, 18, 16))
+    assert not native.supports(x.shape, w.shape, x.dtype)
+    assert native.supports((1, 8, 8, 16), (3, 3, 16, 16), jnp.float32)
+    assert not native.supports((1, 8, 8, 16), (3, 3, 16, 16), jnp.float64)
+    with conv.native_kernels():
+        hlo = jax.jit(lambda x, w: conv.conv2d(x, w)).lower(x, w).as_text()
+    assert native.TARGET not in hlo
+    hlo = jax.jit(jax.grad(lambda x, w: conv.conv2d((x,), w).sum(), argnums=(0, 1))).lower(
+        jnp.ones((1, 8, 8, 4)), jnp.ones((3, 3, 4, 4))).as_text()
+    assert native.TARGET not in hlo and native.GRADIENT_TARGET not in hlo
+    with pytest.raises(ValueError, match="at most 16"):
+        native.conv_same(x, w, 1)
+
+
+@needs_kernel
+def test_training_step_with_native_kernels_matches_the_default():
+    """GRU3_VO (4 maps, 3x3, with the warp) on 12 x 12: the same loss and gradients as the
+    default kernels to float rounding, and the scanned filter keeps its structure."""
+    cfg = with_features(dt.build("GRU3_VO", grid_shape=(12, 12)), 4, 3)
+    params = dt.init_params(jax.random.key(0), cfg)
+    rng = np.random.default_rng(0)
+    shape = (2, 6, 12, 12)
+    vis = (rng.random(shape) > 0.3).astype(np.float32)
+    batch = {"visibility": vis, "occupancy": vis * (rng.random(shape) > 0.8),
+             "ego": (rng.normal(size=(2, 6, 3)) * 0.3).astype(np.float32),
+             "shown": np.array([1, 1, 1, 0, 0, 0], bool)}
+    loss = lambda p: dt.sequence_loss(cfg, p, batch)[0]  # noqa: E731
+    want_v, want_g = jax.value_and_grad(loss)(params)
+    with conv.native_kernels():
+        got_v, got_g = jax.jit(jax.value_and_grad(loss))(params)
+    assert abs(float(got_v) - float(want_v)) < 1e-5 * abs(float(want_v))
+    for a, b in zip(jax.tree.leaves(got_g), jax.tree.leaves(want_g)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6 * float(jnp.max(jnp.abs(b))))
+
+
+def test_without_a_compiler_the_kernel_is_off_with_a_warning(monkeypatch):
+    monkeypatch.setattr(native, "_STATE", {})
+    monkeypatch.setattr(native, "_compiler", lambda: None)
+    monkeypatch.setattr(native, "_cpu_flags", lambda: {"avx512f"})
+    monkeypatch.setattr(native.platform, "system", lambda: "Linux")
+    monkeypatch.setattr(native.platform, "machine", lambda: "x86_64")
+    with pytest.warns(RuntimeWarning, match="no C.. compiler"):
+        assert native.available() is False
+    x = jax.random.normal(jax.random.key(0), (1, 9, 9, 4))
+    w = jax.random.normal(jax.random.key(1), (3, 3, 4, 5))
+    with conv.native_kernels():
+        hlo = jax.jit(lambda x, w: conv.conv2d(x, w)).lower(x, w).as_text()
+        y = conv.conv2d(x, w)
+    assert native.TARGET not in hlo
+    np.testing.assert_allclose(y, conv.conv2d_reference(x, w), rtol=1e-6, atol=1e-6)
+
+
+def test_a_failed_build_is_reported_and_falls_back(monkeypatch, tmp_path):
+    monkeypatch.setattr(native, "_STATE", {})
+    monkeypatch.setattr(native, "_cpu_flags", lambda: {"avx512f"})
+    monkeypatch.setattr(native.platform, "system", lambda: "Linux")
+    monkeypatch.setattr(native.platform, "machine", lambda: "x86_64")
+    monkeypatch.setattr(native, "_compiler", lambda: "/bin/false")
+    monkeypatch.setenv("DTRACK_CACHE_DIR", str(tmp_path))
+    with pytest.warns(RuntimeWarning, match="building it failed"):
+        assert native.available() is False
+    assert not list(tmp_path.glob("*.so"))
