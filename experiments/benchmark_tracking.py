@@ -56,7 +56,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from dtrack import conv, semantic
+from dtrack import conv, native, semantic
 from dtrack import filter as dt
 from dtrack.cell import conv_flops, network_convolutions, training_flops
 from dtrack.configs import with_features
@@ -102,6 +102,9 @@ class Config:
     speedups as the median of the per-repeat ratios."""
     torch_compile: bool = True
     """Also time torch.compile (minutes of compilation per row on a loaded core)."""
+    native: bool = True
+    """Also time dtrack with its opt-in native kernels (`dtrack.native`, DTRACK_NATIVE_CONV=1),
+    where they build; columns `dtrack_native_s` and `native_*`."""
     core: int = -1
     """CPU core the one-thread subprocesses are pinned to; -1: the last one this process may use."""
     paper_rows: tuple[str, ...] = ("moving_sensor", "static_intersection", "drive", "recorded")
@@ -334,7 +337,7 @@ def _jax_session(spec: dict, params, batch) -> tuple[dict, dict, object]:
     forward = jax.jit(loss).lower(state[0], batch).compile()
     t2 = time.perf_counter()
     info = {"loss": float(forward(state[0], batch)), "params": dt.count_params(params),
-            "compile_s": t1 - t0, "forward_compile_s": t2 - t1}
+            "compile_s": t1 - t0, "forward_compile_s": t2 - t1, "native": _native_on()}
 
     def step():
         state[0], state[1], value = train(state[0], state[1], batch)
@@ -353,9 +356,21 @@ def _jax_session(spec: dict, params, batch) -> tuple[dict, dict, object]:
             w = jax.random.normal(jax.random.key(1), ws)
             f = jax.jit(lambda x, w, d=d: conv.conv2d_reference(x, w, d))
             rates[name] = _best_rate(lambda: jax.block_until_ready(f(x, w)), conv_flops(xs, ws))
+            # the native kernel too, where the cells use it (the decoder keeps conv2d_one_map)
+            if (info["native"] and not name.startswith("decoder")
+                    and native.supports(xs, ws, x.dtype)):
+                f = jax.jit(lambda x, w, d=d: native.conv_same(x, w, d))
+                rates[f"{name} native"] = _best_rate(lambda: jax.block_until_ready(f(x, w)),
+                                                     conv_flops(xs, ws))
         return rates
 
     return info, handlers, peak
+
+
+def _native_on() -> bool:
+    """Whether this process traces dtrack.conv onto the native kernel (DTRACK_NATIVE_CONV=1 and
+    the kernel builds here)."""
+    return bool(conv._NATIVE[0]) and native.available()
 
 
 _HLO_OP = re.compile(r"^\s*(?:ROOT\s+)?%?([^\s=]+)\s*=\s*\w+\[([\d,]*)\]\S*\s+([\w\-]+)\(")
@@ -504,7 +519,8 @@ def paired_ratio(slow: list[float], fast: list[float]) -> float:
     return float(np.median(np.asarray(slow) / np.asarray(fast)))
 
 
-def _row_vs_pytorch(cfg: Config, row: str, core: int, with_torch: bool) -> tuple[dict, dict]:
+def _row_vs_pytorch(cfg: Config, row: str, core: int, with_torch: bool,
+                    with_native: bool) -> tuple[dict, dict, dict]:
     tcfg, b = row_config(row)
     params = jax.tree.map(np.asarray, dt.init_params(jax.random.key(0), tcfg))
     batch = synthetic_batch(tcfg, b, cfg.seq_len)
@@ -520,6 +536,12 @@ def _row_vs_pytorch(cfg: Config, row: str, core: int, with_torch: bool) -> tuple
         # forward passes in the same order.
         train = {"dtrack_glibc_default": ("jax_glibc", "train"), "dtrack": ("jax", "train")}
         forward = {"dtrack_forward": ("jax", "forward")}
+        if with_native:  # dtrack with dtrack.native's kernels, between the default and torch
+            workers["jax_native"] = _Worker({**spec, "framework": "jax"}, core,
+                                            {**_ONE_THREAD["jax"], "DTRACK_NATIVE_CONV": "1"},
+                                            log)
+            train["dtrack_native"] = ("jax_native", "train")
+            forward["dtrack_native_forward"] = ("jax_native", "forward")
         if with_torch:
             workers["torch"] = _Worker({**spec, "framework": "torch"}, core,
                                        _ONE_THREAD["torch"], log)
@@ -531,6 +553,9 @@ def _row_vs_pytorch(cfg: Config, row: str, core: int, with_torch: bool) -> tuple
         times = _median_times(workers, commands, cfg.pytorch_repeats)
         breakdown = workers["jax"]("profile")
         rates = {f"dtrack {k}": v for k, v in workers["jax"]("peak").items()}
+        if with_native:
+            rates.update({f"dtrack {k}": v for k, v in workers["jax_native"]("peak").items()
+                          if k.endswith(" native")})
         if with_torch:
             rates.update({f"torch {k}": v for k, v in workers["torch"]("peak").items()})
         infos = {k: w.info for k, w in workers.items()}
@@ -556,6 +581,20 @@ def _vs_row(times: dict, infos: dict) -> dict:
                 "dtrack_step_spread": max(steps["dtrack"]) / min(steps["dtrack"]),
                 "keep_freed_memory_speedup": paired_ratio(steps["dtrack_glibc_default"],
                                                           steps["dtrack"])})
+    if "jax_native" in infos:
+        nt = infos["jax_native"]
+        row.update({"native_gain": paired_ratio(steps["dtrack"], steps["dtrack_native"]),
+                    "native_forward_gain": paired_ratio(steps["dtrack_forward"],
+                                                        steps["dtrack_native_forward"]),
+                    "native_compile_s": nt["compile_s"], "native_loss": nt["loss"],
+                    "native_loss_rel_diff": abs(nt["loss"] - jx["loss"]) / abs(jx["loss"])})
+        if "torch" in infos:
+            row["native_speedup"] = paired_ratio(steps["torch"], steps["dtrack_native"])
+            row["native_forward_speedup"] = paired_ratio(steps["torch_forward"],
+                                                         steps["dtrack_native_forward"])
+        if "compiled" in steps:
+            row["native_speedup_vs_compiled"] = paired_ratio(steps["compiled"],
+                                                             steps["dtrack_native"])
     if "torch" in infos:
         tc = infos["torch"]
         row["speedup"] = paired_ratio(steps["torch"], steps["dtrack"])
@@ -583,6 +622,8 @@ def _floor_row(tcfg, batch: int, seq_len: int, times: dict, rates: dict) -> dict
            "floor_s": floor_s, "dtrack_s": times["dtrack"]["wall"],
            "fraction": floor_s / times["dtrack"]["wall"]}
     row.update({f"rate_gflops/{k}": v for k, v in rates.items()})
+    if "dtrack_native" in times:
+        row["native_fraction"] = floor_s / times["dtrack_native"]["wall"]
     if "torch" in times:
         row["torch_fraction"] = floor_s / times["torch"]["wall"]
     if "compiled" in times:
@@ -680,10 +721,15 @@ def _vs_pytorch(cfg: Config) -> tuple[dict, dict, dict]:
     if not with_torch:
         print("vs_pytorch: torch is not installed (pip install -e .[bench]); timing dtrack alone",
               flush=True)
+    with_native = cfg.native and native.available()  # built once here, for the workers
+    if cfg.native and not with_native:
+        print("vs_pytorch: dtrack.native's kernel is unavailable here; timing XLA's alone",
+              flush=True)
     core = cfg.core if cfg.core >= 0 else max(os.sched_getaffinity(0))
     vs, floor, breakdown = {}, {}, {}
     for row in cfg.pytorch_rows:
-        vs[row], floor[row], breakdown[row] = _row_vs_pytorch(cfg, row, core, with_torch)
+        vs[row], floor[row], breakdown[row] = _row_vs_pytorch(cfg, row, core, with_torch,
+                                                              with_native)
         print(row, {k: (round(v, 4) if isinstance(v, float) else v) for k, v in vs[row].items()},
               flush=True)
     if not with_torch:

@@ -567,9 +567,23 @@ def benchmark_vs_pytorch() -> str:
                  num(get(floor, name, "fraction"), 2), seconds(r.get("dtrack_glibc_default_s")),
                  num(r.get("keep_freed_memory_speedup"), 2) + "x"]
                 for name, r in vs.items() if isinstance(r, dict)]
-        return table(["row (20 frames, one thread)", "dtrack", "PyTorch eager", "torch.compile",
-                      "speedup vs eager", "speedup vs compiled", "fraction of the FLOP floor",
-                      "dtrack, glibc's default", "gain from kept memory"], rows)
+        out = table(["row (20 frames, one thread)", "dtrack", "PyTorch eager", "torch.compile",
+                     "speedup vs eager", "speedup vs compiled", "fraction of the FLOP floor",
+                     "dtrack, glibc's default", "gain from kept memory"], rows)
+        native = [[name, seconds(r.get("dtrack_native_s")), num(r.get("native_gain"), 2) + "x",
+                   num(r.get("native_speedup"), 2) + "x",
+                   num(r.get("native_speedup_vs_compiled"), 2) + "x",
+                   num(get(floor, name, "native_fraction"), 2),
+                   "-" if r.get("native_loss_rel_diff") is None
+                   else f"{r['native_loss_rel_diff']:.0e}"]
+                  for name, r in vs.items() if isinstance(r, dict) and "dtrack_native_s" in r]
+        if native:
+            out += ("\n\nWith the opt-in native kernels (`DTRACK_NATIVE_CONV=1`, "
+                    "`dtrack.conv.native_kernels()`), in the same run:\n\n" + table(
+                        ["row", "dtrack, native kernels", "gain over dtrack's default",
+                         "speedup vs eager", "speedup vs compiled", "fraction of the FLOP floor",
+                         "loss, relative difference"], native))
+        return out
 
     return block(load("benchmark_tracking"), path, body,
                  "One training step (forward, backward, Adam) of the same network: gru3vo_45 is "
