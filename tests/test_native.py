@@ -124,3 +124,27 @@ def test_a_failed_build_is_reported_and_falls_back(monkeypatch, tmp_path):
     with pytest.warns(RuntimeWarning, match="building it failed"):
         assert native.available() is False
     assert not list(tmp_path.glob("*.so"))
+
+
+def test_data_parallel_over_several_devices_warns_that_native_kernels_gather(tmp_path):
+    """Two CPU devices (a child process: the count is fixed when jax starts)."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import warnings, jax\n"
+            "from dtrack import train\n"
+            "with warnings.catch_warnings(record=True) as w:\n"
+            "    warnings.simplefilter('always')\n"
+            "    train.DataParallel()\n"
+            "print(len(jax.devices()), [str(x.message) for x in w])\n")
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+           "JAX_PLATFORMS": "cpu", "DTRACK_NATIVE_CONV": "1"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.startswith("2 ") and "native kernels on" in out.stdout
+    env["DTRACK_NATIVE_CONV"] = "0"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "2 []", out.stdout + out.stderr[-2000:]
