@@ -681,6 +681,12 @@ def performance_summary() -> str:
         rows.append([label, f"{seconds(r1.get('dtrack_s'))} / {seconds(r4.get('dtrack_s'))}",
                      f"{num(r1.get('speedup'), 2)}x / {num(r4.get('speedup'), 2)}x",
                      f"{num(r1.get('speedup_vs_compiled'), 2)}x / {num(r4.get('speedup_vs_compiled'), 2)}x"])
+        if "dtrack_native_s" in r1:
+            rows.append(["same, native kernels (`DTRACK_NATIVE_CONV=1`)",
+                         f"{seconds(r1.get('dtrack_native_s'))} / {seconds(r4.get('dtrack_native_s'))}",
+                         f"{num(r1.get('native_speedup'), 2)}x / {num(r4.get('native_speedup'), 2)}x",
+                         f"{num(r1.get('native_speedup_vs_compiled'), 2)}x / "
+                         f"{num(r4.get('native_speedup_vs_compiled'), 2)}x"])
     cs = get(gp, "tables", "cold_start", "n1000") or {}
     rows.append(["gpenv GP fit, N = 1000, second fresh process", seconds(cs.get("second_process_s")),
                  f"{num(cs.get('speedup_second_process'), 1)}x", "-"])
