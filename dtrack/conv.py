@@ -84,9 +84,11 @@ def _input_grad(g: jax.Array, w: jax.Array, dilation: int) -> jax.Array:
 
 
 # XLA:CPU hands a convolution to YNNPACK when it has more than 16 input or output features, and
-# to Eigen otherwise. For the weight gradient's shape (an H x W kernel, the batch as features)
-# Eigen is 1.5-5x faster (`python -m experiments.benchmark_tracking`, table
-# `weight_gradient`), so it is split into convolutions of at most this many output features.
+# to Eigen otherwise. The weight gradient's shape (an H x W kernel, the batch as features) is
+# split into convolutions of at most this many output features, for Eigen: which of the two is
+# faster depends on the CPU and the shape (`python -m experiments.benchmark_tracking`, table
+# `weight_gradient`, times both). The split stays as the committed results were produced with
+# it; the native kernels (`native_kernels`) replace both.
 _EIGEN_FEATURES = 16
 
 
