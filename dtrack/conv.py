@@ -181,7 +181,17 @@ def conv2d(x: jax.Array | tuple[jax.Array, ...], w: jax.Array, dilation: int = 1
 
 
 _CUSTOM = [True]  # read at trace time by conv2d and conv2d_one_map
-_NATIVE = [os.environ.get("DTRACK_NATIVE_CONV", "0") == "1"]  # read at trace time by _forward
+
+
+def native_from_env(value: str | None) -> bool:
+    """`DTRACK_NATIVE_CONV`: unset, empty or "0" is off, "1" on; anything else is an error."""
+    if value in (None, "", "0", "1"):
+        return value == "1"
+    raise ValueError(f"DTRACK_NATIVE_CONV must be 0 or 1 (or unset), got {value!r}")
+
+
+# read at trace time by _forward and weight_gradient
+_NATIVE = [native_from_env(os.environ.get("DTRACK_NATIVE_CONV"))]
 
 
 def add_bias(x: jax.Array, *biases: jax.Array | None) -> jax.Array:

@@ -148,3 +148,10 @@ def test_data_parallel_over_several_devices_warns_that_native_kernels_gather(tmp
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                          timeout=120)
     assert out.returncode == 0 and out.stdout.strip() == "2 []", out.stdout + out.stderr[-2000:]
+
+
+def test_the_environment_switch_takes_0_or_1_and_names_itself_otherwise():
+    assert conv.native_from_env(None) is False and conv.native_from_env("") is False
+    assert conv.native_from_env("0") is False and conv.native_from_env("1") is True
+    with pytest.raises(ValueError, match="DTRACK_NATIVE_CONV must be 0 or 1.*'yes'"):
+        conv.native_from_env("yes")
