@@ -224,6 +224,77 @@ void WGrad(const float* x, const float* g, float* dw, int64_t N, int64_t H, int6
   }
 }
 
+// For at most 8 output maps: lanes 2*co + p of pair c accumulate x[2c + p] g[co], so that the
+// 16 lanes stay busy (g's 8 maps duplicated into lane pairs, x's two maps broadcast as a pair).
+template <int CP>
+inline void WGradRow8(const float* __restrict xj, int64_t Cp, const float* __restrict gr,
+                      int64_t W, int64_t Co, __mmask16 gmask, __m512* __restrict accp) {
+  const __m512i dup = _mm512_set_epi32(7, 7, 6, 6, 5, 5, 4, 4, 3, 3, 2, 2, 1, 1, 0, 0);
+  __m512 acc[CP];
+#pragma GCC unroll 16
+  for (int c = 0; c < CP; ++c) acc[c] = accp[c];
+  for (int64_t j = 0; j < W; ++j) {
+    const __m512 gv = _mm512_permutexvar_ps(dup, _mm512_maskz_loadu_ps(gmask, gr + j * Co));
+#pragma GCC unroll 16
+    for (int c = 0; c < CP; ++c) {
+      double two;
+      std::memcpy(&two, xj + j * Cp + 2 * c, sizeof(double));
+      acc[c] = _mm512_fmadd_ps(_mm512_castpd_ps(_mm512_set1_pd(two)), gv, acc[c]);
+    }
+  }
+#pragma GCC unroll 16
+  for (int c = 0; c < CP; ++c) accp[c] = acc[c];
+}
+
+template <int CP>
+void WGradBlock8(const float* xp, int64_t Wp, int64_t Cp, int64_t Ci, int64_t c0,
+                 const float* g, int64_t H, int64_t W, int64_t Co, int64_t off, float* dwt) {
+  const __mmask16 gmask = static_cast<__mmask16>((1u << Co) - 1);
+  alignas(64) __m512 acc[CP];
+  for (int c = 0; c < CP; ++c) acc[c] = _mm512_setzero_ps();
+  for (int64_t i = 0; i < H; ++i)
+    WGradRow8<CP>(xp + i * Wp * Cp + off + 2 * c0, Cp, g + i * W * Co, W, Co, gmask, acc);
+  alignas(64) float lanes[16];
+  for (int c = 0; c < CP; ++c) {
+    _mm512_store_ps(lanes, acc[c]);
+    for (int q = 0; q < 2; ++q) {
+      const int64_t ci = 2 * (c0 + c) + q;
+      if (ci >= Ci) continue;  // the zero map that pads an odd count
+      for (int64_t co = 0; co < Co; ++co) dwt[ci * Co + co] += lanes[2 * co + q];
+    }
+  }
+}
+
+void WGrad8(const float* x, const float* g, float* dw, int64_t N, int64_t H, int64_t W,
+            int64_t Ci, int64_t Co, int64_t k, int64_t d) {
+  const int64_t p = d * (k / 2), Wp = W + 2 * p, Cp = (Ci + 1) / 2 * 2, pairs = Cp / 2;
+  std::fill(dw, dw + k * k * Ci * Co, 0.f);
+  std::vector<float> xp;
+  for (int64_t n = 0; n < N; ++n) {
+    PadImage(x + n * H * W * Ci, H, W, Ci, Cp, p, xp);
+    const float* gn = g + n * H * W * Co;
+    for (int64_t a = 0; a < k; ++a)
+      for (int64_t b = 0; b < k; ++b) {
+        const int64_t off = (a * d * Wp + b * d) * Cp;
+        float* dwt = dw + (a * k + b) * Ci * Co;
+        int64_t c0 = 0;
+        for (; pairs - c0 >= 8; c0 += 8)
+          WGradBlock8<8>(xp.data(), Wp, Cp, Ci, c0, gn, H, W, Co, off, dwt);
+        const float* xd = xp.data();
+        switch (pairs - c0) {  // the last 1-7 pairs in one sweep
+          case 7: WGradBlock8<7>(xd, Wp, Cp, Ci, c0, gn, H, W, Co, off, dwt); break;
+          case 6: WGradBlock8<6>(xd, Wp, Cp, Ci, c0, gn, H, W, Co, off, dwt); break;
+          case 5: WGradBlock8<5>(xd, Wp, Cp, Ci, c0, gn, H, W, Co, off, dwt); break;
+          case 4: WGradBlock8<4>(xd, Wp, Cp, Ci, c0, gn, H, W, Co, off, dwt); break;
+          case 3: WGradBlock8<3>(xd, Wp, Cp, Ci, c0, gn, H, W, Co, off, dwt); break;
+          case 2: WGradBlock8<2>(xd, Wp, Cp, Ci, c0, gn, H, W, Co, off, dwt); break;
+          case 1: WGradBlock8<1>(xd, Wp, Cp, Ci, c0, gn, H, W, Co, off, dwt); break;
+          default: break;
+        }
+      }
+  }
+}
+
 ffi::Error WeightGradient(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> g,
                           ffi::ResultBuffer<ffi::F32> dw, int64_t k, int64_t dilation) {
   const auto xd = x.dimensions();
@@ -239,7 +310,9 @@ ffi::Error WeightGradient(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> g,
   int64_t N = 1;
   for (size_t i = 0; i + 3 < r; ++i) N *= xd[i];
   const int64_t H = xd[r - 3], W = xd[r - 2], Ci = xd[r - 1], Co = gd[r - 1];
-  if (Co <= 16)
+  if (Co <= 8)
+    WGrad8(x.typed_data(), g.typed_data(), dw->typed_data(), N, H, W, Ci, Co, k, dilation);
+  else if (Co <= 16)
     WGrad<1, 16>(x.typed_data(), g.typed_data(), dw->typed_data(), N, H, W, Ci, Co, k,
                  dilation);
   else
