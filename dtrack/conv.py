@@ -69,9 +69,13 @@ def conv2d_reference(x: jax.Array, w: jax.Array, dilation: int = 1) -> jax.Array
     return y.reshape(lead + y.shape[1:])
 
 
+def _use_native(shape_ok: bool) -> bool:
+    """Trace onto dtrack.native: switched on, a shape it takes, a CPU backend, the kernel built."""
+    return _NATIVE[0] and shape_ok and jax.default_backend() == "cpu" and native.available()
+
+
 def _forward(x: jax.Array, w: jax.Array, dilation: int) -> jax.Array:
-    if (_NATIVE[0] and native.supports(x.shape, w.shape, x.dtype)
-            and jax.default_backend() == "cpu" and native.available()):
+    if _use_native(native.supports(x.shape, w.shape, x.dtype)):
         return native.conv_same(x, w, dilation)
     pad = _padding(w.shape[0], dilation)
     return lax.conv_general_dilated(x, w, (1, 1), (pad, pad), rhs_dilation=(dilation, dilation),
@@ -97,8 +101,7 @@ def weight_gradient(x: jax.Array, g: jax.Array, k: int, dilation: int,
     """dw[a, b, i, o] = sum_{n,y,x} xpad[n, y + a*d, x + b*d, i] * g[n, y, x, o], `(k, k, C_in,
     C_out)`: 'VALID' convolutions in which the input channels play the batch, the batch the
     input features and the cotangent the (H x W) kernel, so each output position is one tap."""
-    if (_NATIVE[0] and native.supports_gradient(x.shape, g.shape, x.dtype)
-            and jax.default_backend() == "cpu" and native.available()):
+    if _use_native(native.supports_gradient(x.shape, g.shape, x.dtype)):
         return native.weight_gradient(x, g, k, dilation)
     pad = _padding(k, dilation)
     xp = jnp.pad(x, ((0, 0), pad, pad, (0, 0)))

@@ -531,9 +531,9 @@ def _row_vs_pytorch(cfg: Config, row: str, core: int, with_torch: bool,
         workers = {"jax": _Worker({**spec, "framework": "jax"}, core, _ONE_THREAD["jax"], log),
                    "jax_glibc": _Worker({**spec, "framework": "jax", "keep_freed_memory": False},
                                         core, _ONE_THREAD["jax"], log)}
-        # Each compared pair sits side by side (see _median_times): dtrack's training step
-        # between glibc's default and torch eager, torch.compile's after eager's, and the
-        # forward passes in the same order.
+        # Each compared pair sits side by side (see _median_times): training steps in the
+        # order glibc's default, dtrack, dtrack with native kernels, torch eager,
+        # torch.compile, then the forward passes in the same order.
         train = {"dtrack_glibc_default": ("jax_glibc", "train"), "dtrack": ("jax", "train")}
         forward = {"dtrack_forward": ("jax", "forward")}
         if with_native:  # dtrack with dtrack.native's kernels, between the default and torch

@@ -197,31 +197,41 @@ void WGradBlock(const float* xp, int64_t Wp, int64_t Ci, int64_t ci0, const floa
   }
 }
 
-template <int NV, int CB>
-void WGrad(const float* x, const float* g, float* dw, int64_t N, int64_t H, int64_t W,
-           int64_t Ci, int64_t Co, int64_t k, int64_t d) {
-  const __mmask16 last = static_cast<__mmask16>((1u << (Co - (NV - 1) * 16)) - 1);
+// Zero `dw`, then for every image (padded to Cp maps) and tap call
+// `sweep(padded image, g of the image, offset of the tap in the padded image, dw of the tap)`.
+template <typename Sweep>
+void ForEachImageAndTap(const float* x, const float* g, float* dw, int64_t N, int64_t H,
+                        int64_t W, int64_t Ci, int64_t Cp, int64_t Co, int64_t k, int64_t d,
+                        Sweep sweep) {
   const int64_t p = d * (k / 2), Wp = W + 2 * p;
   std::fill(dw, dw + k * k * Ci * Co, 0.f);
   std::vector<float> xp;
   for (int64_t n = 0; n < N; ++n) {
-    PadImage(x + n * H * W * Ci, H, W, Ci, Ci, p, xp);
+    PadImage(x + n * H * W * Ci, H, W, Ci, Cp, p, xp);
     const float* gn = g + n * H * W * Co;
     for (int64_t a = 0; a < k; ++a)
-      for (int64_t b = 0; b < k; ++b) {
-        const int64_t off = (a * d * Wp + b * d) * Ci;
-        float* dwt = dw + (a * k + b) * Ci * Co;
-        int64_t ci0 = 0;
-        for (; Ci - ci0 >= CB; ci0 += CB)
-          WGradBlock<NV, CB>(xp.data(), Wp, Ci, ci0, gn, H, W, Co, off, last, dwt);
-        for (; Ci - ci0 >= 8; ci0 += 8)
-          WGradBlock<NV, 8>(xp.data(), Wp, Ci, ci0, gn, H, W, Co, off, last, dwt);
-        for (; Ci - ci0 >= 2; ci0 += 2)
-          WGradBlock<NV, 2>(xp.data(), Wp, Ci, ci0, gn, H, W, Co, off, last, dwt);
-        for (; ci0 < Ci; ++ci0)
-          WGradBlock<NV, 1>(xp.data(), Wp, Ci, ci0, gn, H, W, Co, off, last, dwt);
-      }
+      for (int64_t b = 0; b < k; ++b)
+        sweep(xp.data(), gn, (a * d * Wp + b * d) * Cp, dw + (a * k + b) * Ci * Co);
   }
+}
+
+template <int NV, int CB>
+void WGrad(const float* x, const float* g, float* dw, int64_t N, int64_t H, int64_t W,
+           int64_t Ci, int64_t Co, int64_t k, int64_t d) {
+  const __mmask16 last = static_cast<__mmask16>((1u << (Co - (NV - 1) * 16)) - 1);
+  const int64_t Wp = W + 2 * d * (k / 2);
+  ForEachImageAndTap(x, g, dw, N, H, W, Ci, Ci, Co, k, d,
+                     [&](const float* xp, const float* gn, int64_t off, float* dwt) {
+    int64_t ci0 = 0;
+    for (; Ci - ci0 >= CB; ci0 += CB)
+      WGradBlock<NV, CB>(xp, Wp, Ci, ci0, gn, H, W, Co, off, last, dwt);
+    for (; Ci - ci0 >= 8; ci0 += 8)
+      WGradBlock<NV, 8>(xp, Wp, Ci, ci0, gn, H, W, Co, off, last, dwt);
+    for (; Ci - ci0 >= 2; ci0 += 2)
+      WGradBlock<NV, 2>(xp, Wp, Ci, ci0, gn, H, W, Co, off, last, dwt);
+    for (; ci0 < Ci; ++ci0)
+      WGradBlock<NV, 1>(xp, Wp, Ci, ci0, gn, H, W, Co, off, last, dwt);
+  });
 }
 
 // For at most 8 output maps: lanes 2*co + p of pair c accumulate x[2c + p] g[co], so that the
@@ -267,32 +277,23 @@ void WGradBlock8(const float* xp, int64_t Wp, int64_t Cp, int64_t Ci, int64_t c0
 
 void WGrad8(const float* x, const float* g, float* dw, int64_t N, int64_t H, int64_t W,
             int64_t Ci, int64_t Co, int64_t k, int64_t d) {
-  const int64_t p = d * (k / 2), Wp = W + 2 * p, Cp = (Ci + 1) / 2 * 2, pairs = Cp / 2;
-  std::fill(dw, dw + k * k * Ci * Co, 0.f);
-  std::vector<float> xp;
-  for (int64_t n = 0; n < N; ++n) {
-    PadImage(x + n * H * W * Ci, H, W, Ci, Cp, p, xp);
-    const float* gn = g + n * H * W * Co;
-    for (int64_t a = 0; a < k; ++a)
-      for (int64_t b = 0; b < k; ++b) {
-        const int64_t off = (a * d * Wp + b * d) * Cp;
-        float* dwt = dw + (a * k + b) * Ci * Co;
-        int64_t c0 = 0;
-        for (; pairs - c0 >= 8; c0 += 8)
-          WGradBlock8<8>(xp.data(), Wp, Cp, Ci, c0, gn, H, W, Co, off, dwt);
-        const float* xd = xp.data();
-        switch (pairs - c0) {  // the last 1-7 pairs in one sweep
-          case 7: WGradBlock8<7>(xd, Wp, Cp, Ci, c0, gn, H, W, Co, off, dwt); break;
-          case 6: WGradBlock8<6>(xd, Wp, Cp, Ci, c0, gn, H, W, Co, off, dwt); break;
-          case 5: WGradBlock8<5>(xd, Wp, Cp, Ci, c0, gn, H, W, Co, off, dwt); break;
-          case 4: WGradBlock8<4>(xd, Wp, Cp, Ci, c0, gn, H, W, Co, off, dwt); break;
-          case 3: WGradBlock8<3>(xd, Wp, Cp, Ci, c0, gn, H, W, Co, off, dwt); break;
-          case 2: WGradBlock8<2>(xd, Wp, Cp, Ci, c0, gn, H, W, Co, off, dwt); break;
-          case 1: WGradBlock8<1>(xd, Wp, Cp, Ci, c0, gn, H, W, Co, off, dwt); break;
-          default: break;
-        }
-      }
-  }
+  const int64_t Wp = W + 2 * d * (k / 2), Cp = (Ci + 1) / 2 * 2, pairs = Cp / 2;
+  ForEachImageAndTap(x, g, dw, N, H, W, Ci, Cp, Co, k, d,
+                     [&](const float* xd, const float* gn, int64_t off, float* dwt) {
+    int64_t c0 = 0;
+    for (; pairs - c0 >= 8; c0 += 8)
+      WGradBlock8<8>(xd, Wp, Cp, Ci, c0, gn, H, W, Co, off, dwt);
+    switch (pairs - c0) {  // the last 1-7 pairs in one sweep
+      case 7: WGradBlock8<7>(xd, Wp, Cp, Ci, c0, gn, H, W, Co, off, dwt); break;
+      case 6: WGradBlock8<6>(xd, Wp, Cp, Ci, c0, gn, H, W, Co, off, dwt); break;
+      case 5: WGradBlock8<5>(xd, Wp, Cp, Ci, c0, gn, H, W, Co, off, dwt); break;
+      case 4: WGradBlock8<4>(xd, Wp, Cp, Ci, c0, gn, H, W, Co, off, dwt); break;
+      case 3: WGradBlock8<3>(xd, Wp, Cp, Ci, c0, gn, H, W, Co, off, dwt); break;
+      case 2: WGradBlock8<2>(xd, Wp, Cp, Ci, c0, gn, H, W, Co, off, dwt); break;
+      case 1: WGradBlock8<1>(xd, Wp, Cp, Ci, c0, gn, H, W, Co, off, dwt); break;
+      default: break;
+    }
+  });
 }
 
 ffi::Error WeightGradient(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> g,
