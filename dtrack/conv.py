@@ -70,8 +70,10 @@ def conv2d_reference(x: jax.Array, w: jax.Array, dilation: int = 1) -> jax.Array
 
 
 def _use_native(shape_ok: bool) -> bool:
-    """Trace onto dtrack.native: switched on, a shape it takes, a CPU backend, the kernel built."""
-    return _NATIVE[0] and shape_ok and jax.default_backend() == "cpu" and native.available()
+    """Trace onto dtrack.native: switched on, a shape it takes, a CPU backend, the kernel built
+    (where it cannot be, silently unless it was asked for explicitly; a failed build warns)."""
+    return (_NATIVE[0] and shape_ok and jax.default_backend() == "cpu"
+            and native.available(quiet=not _NATIVE[1]))
 
 
 def _forward(x: jax.Array, w: jax.Array, dilation: int) -> jax.Array:
@@ -92,7 +94,7 @@ def _input_grad(g: jax.Array, w: jax.Array, dilation: int) -> jax.Array:
 # split into convolutions of at most this many output features, for Eigen: which of the two is
 # faster depends on the CPU and the shape (`python -m experiments.benchmark_tracking`, table
 # `weight_gradient`, times both). The split stays as the committed results were produced with
-# it; the native kernels (`native_kernels`) replace both.
+# it; the native kernels (`native_kernels`, the default where they build) replace both.
 _EIGEN_FEATURES = 16
 
 
@@ -187,14 +189,16 @@ _CUSTOM = [True]  # read at trace time by conv2d and conv2d_one_map
 
 
 def native_from_env(value: str | None) -> bool:
-    """`DTRACK_NATIVE_CONV`: unset, empty or "0" is off, "1" on; anything else is an error."""
+    """`DTRACK_NATIVE_CONV`: unset, empty or "1" is on (where the kernel builds), "0" off;
+    anything else is an error."""
     if value in (None, "", "0", "1"):
-        return value == "1"
+        return value != "0"
     raise ValueError(f"DTRACK_NATIVE_CONV must be 0 or 1 (or unset), got {value!r}")
 
 
-# read at trace time by _forward and weight_gradient
-_NATIVE = [native_from_env(os.environ.get("DTRACK_NATIVE_CONV"))]
+# read at trace time by _forward, weight_gradient and _one_map: [on, asked for explicitly]
+_NATIVE = [native_from_env(os.environ.get("DTRACK_NATIVE_CONV")),
+           os.environ.get("DTRACK_NATIVE_CONV") == "1"]
 
 
 def add_bias(x: jax.Array, *biases: jax.Array | None) -> jax.Array:
@@ -222,18 +226,18 @@ def lax_gradients():
 
 @contextlib.contextmanager
 def native_kernels(enabled: bool = True):
-    """Inside this context, `conv2d`'s convolutions with at most 16 maps in and out (forward
-    and input gradient) trace as `dtrack.native.conv_same`, and its weight gradients with at
-    most 32 output maps as `dtrack.native.weight_gradient`, where the kernel is available;
-    else as XLA's. Opt-in (or `DTRACK_NATIVE_CONV=1`): it sums in another order, so values agree
-    with the default to float rounding, not bit for bit. Like `lax_gradients`, it affects what
-    is traced inside it only."""
-    previous = _NATIVE[0]
-    _NATIVE[0] = bool(enabled)
+    """Inside this context, `conv2d`'s and `conv2d_one_map`'s convolutions trace onto
+    `dtrack.native`'s kernels where they take the shape (`native.supports`,
+    `supports_gradient`, `supports_one_map`) and the kernel is available, or (`enabled=False`)
+    onto XLA's. The kernels are the default (`DTRACK_NATIVE_CONV=0` turns them off for a
+    process); they sum in another order, so values agree with XLA's to float rounding, not bit
+    for bit. Like `lax_gradients`, it affects what is traced inside it only."""
+    previous = list(_NATIVE)
+    _NATIVE[:] = [bool(enabled), bool(enabled)]
     try:
         yield
     finally:
-        _NATIVE[0] = previous
+        _NATIVE[:] = previous
 
 
 # ----------------------------------------------------------------------------- one output map
@@ -264,8 +268,14 @@ def _tap_matrix(w: jax.Array) -> jax.Array:
     return w[..., 0].reshape(k * k, c).T
 
 
+def _native_one_map(x: jax.Array, w: jax.Array) -> bool:
+    return _use_native(native.supports_one_map(x.shape, w.shape, x.dtype))
+
+
 @partial(jax.custom_vjp, nondiff_argnums=(2,))
 def _one_map(x: jax.Array, w: jax.Array, dilation: int) -> jax.Array:
+    if _native_one_map(x, w):
+        return native.conv_one_map(x, w, dilation)
     return _tap_sum(x @ _tap_matrix(w), w.shape[0], dilation)
 
 
@@ -276,6 +286,9 @@ def _one_map_fwd(x, w, dilation):
 def _one_map_bwd(dilation, res, g):
     x, w = res
     k, c = w.shape[0], w.shape[2]
+    if _native_one_map(x, w):
+        dx = _input_grad(g[..., None], w, dilation)
+        return dx.astype(x.dtype), native.one_map_weight_gradient(x, g, k, dilation).astype(w.dtype)
     spread = _tap_spread(g, k, dilation)  # (N, H, W, k*k): the cotangent of every tap's map
     dx = spread @ _tap_matrix(w).T
     dm = jnp.einsum("nhwc,nhwt->tc", x, spread)

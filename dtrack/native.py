@@ -1,20 +1,21 @@
-"""Native CPU kernel for the narrow convolutions of the tracker cells (opt-in).
+"""Native CPU kernels for the narrow convolutions of the tracker cells (the default on CPU).
 
 XLA:CPU runs a convolution with at most 16 input and output maps on Eigen's generic kernel
 (wider ones go to YNNPACK), at a third to a half of what a direct kernel reaches for the 5x5,
-8-16-map convolutions of GRU3_VO at 45 x 45 (`python -m experiments.benchmark_tracking`, column
-`native_speedup` of table `vs_pytorch`). `dtrack/_native/conv.cc` is such a kernel: a 'same'
-NHWC convolution on AVX-512, called from XLA as a typed FFI custom call.
+8-16-map convolutions of GRU3_VO at 45 x 45, and the decoder's convolution to one map at a
+tenth (`python -m experiments.benchmark_tracking`, column `native_gain` of table
+`vs_pytorch`). `dtrack/_native/conv.cc` holds such kernels: 'same' NHWC convolutions and their
+weight gradients on AVX-512, called from XLA as typed FFI custom calls on XLA's intra-op
+thread pool (each chunk writes its own outputs, so results do not depend on the thread count).
 
-It is compiled on first use with the system's C++ compiler (`$CXX`, else `c++` or `g++`),
+They are compiled on first use with the system's C++ compiler (`$CXX`, else `c++` or `g++`),
 `-O3 -march=native`, into `$DTRACK_CACHE_DIR` (default `~/.cache/dtrack`), once per source,
-jaxlib version and CPU. Nothing is compiled at import. Where there is no compiler, no AVX-512,
-no Linux `/proc/cpuinfo` or the build fails, `available()` is False (with a warning naming the
-reason once) and `dtrack.conv` keeps XLA's convolution.
-
-It sums in another order than XLA's kernel, so results agree with it to float rounding only;
-that is why it is opt-in (`dtrack.conv.native_kernels()`, or `DTRACK_NATIVE_CONV=1` in the
-environment) rather than the default under which the committed results were produced.
+jaxlib version and CPU. Nothing is compiled at import. Where there is no compiler, no AVX-512
+or no Linux x86-64, `available()` is False and `dtrack.conv` keeps XLA's convolutions (warning
+only where the kernels were asked for with `DTRACK_NATIVE_CONV=1`); a failed build always
+warns. `DTRACK_NATIVE_CONV=0` keeps XLA's kernels for a process, `dtrack.conv.native_kernels()`
+switches for what is traced inside it. The kernels sum in another order than XLA's, so results
+agree with XLA's to float rounding only.
 """
 from __future__ import annotations
 
@@ -33,11 +34,16 @@ import jax.numpy as jnp
 import numpy as np
 
 MAX_FEATURES = 16
-"""`conv_same` takes convolutions with at most this many input and output maps."""
+"""`conv_same` takes convolutions with at most this many output maps, and as many input maps or
+up to MAX_INPUT_FEATURES that are not a multiple of 8 (XLA runs those on YNNPACK's fast path
+otherwise, as fast as this kernel: `supports`)."""
+MAX_INPUT_FEATURES = 64
 MAX_GRADIENT_FEATURES = 32
 """`weight_gradient` takes kernels with at most this many output maps (any number in)."""
 TARGET = "dtrack_conv_same"
 GRADIENT_TARGET = "dtrack_conv_weight_gradient"
+ONE_MAP_TARGET = "dtrack_conv_one_map"
+ONE_MAP_GRADIENT_TARGET = "dtrack_conv_one_map_weight_gradient"
 _SOURCE = pathlib.Path(__file__).with_name("_native") / "conv.cc"
 _STATE: dict = {}
 
@@ -86,39 +92,50 @@ def _build(cxx: str, flags: set[str]) -> pathlib.Path:
     return out
 
 
-def available() -> bool:
-    """Whether the kernel can run here (built and registered on the first call)."""
+def available(quiet: bool = False) -> bool:
+    """Whether the kernels can run here (built and registered on the first call). Where they
+    cannot, the reason is warned once; with `quiet`, only a failed build is (no Linux x86-64,
+    AVX-512 or compiler is the expected case of other machines, where XLA's kernels serve)."""
     if "ok" not in _STATE:
-        _STATE["ok"], reason = False, None
+        _STATE["ok"], _STATE["reason"], _STATE["warned"] = False, None, False
         flags, cxx = _cpu_flags(), _compiler()
         if platform.system() != "Linux" or platform.machine() != "x86_64":
-            reason = f"needs Linux on x86_64, not {platform.system()} on {platform.machine()}"
+            _STATE["reason"] = (f"needs Linux on x86_64, not {platform.system()} on "
+                                f"{platform.machine()}")
         elif "avx512f" not in flags:
-            reason = "the CPU has no AVX-512"
+            _STATE["reason"] = "the CPU has no AVX-512"
         elif cxx is None:
-            reason = "no C++ compiler ($CXX, c++, g++ or clang++) on PATH"
+            _STATE["reason"] = "no C++ compiler ($CXX, c++, g++ or clang++) on PATH"
         else:
             try:
                 lib = ctypes.cdll.LoadLibrary(str(_build(cxx, flags)))
                 jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.DtrackConvSame),
                                             platform="cpu")
-                jax.ffi.register_ffi_target(
-                    GRADIENT_TARGET, jax.ffi.pycapsule(lib.DtrackConvWeightGradient),
-                    platform="cpu")
+                for target, symbol in ((GRADIENT_TARGET, lib.DtrackConvWeightGradient),
+                                       (ONE_MAP_TARGET, lib.DtrackConvOneMap),
+                                       (ONE_MAP_GRADIENT_TARGET, lib.DtrackConvOneMapGradient)):
+                    jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(symbol),
+                                                platform="cpu")
                 _STATE["ok"] = True
             except Exception as e:  # a failed build must not stop training on XLA's kernel
-                reason = f"building it failed: {e}"
-        if reason:
-            warnings.warn(f"dtrack.native: the native convolution is off ({reason}); "
-                          "dtrack.conv uses XLA's", RuntimeWarning, stacklevel=2)
+                _STATE["reason"], _STATE["failed"] = f"building it failed: {e}", True
+    reason = _STATE["reason"]
+    if reason and not _STATE["warned"] and (not quiet or _STATE.get("failed")):
+        _STATE["warned"] = True
+        warnings.warn(f"dtrack.native: the native convolution is off ({reason}); "
+                      "dtrack.conv uses XLA's", RuntimeWarning, stacklevel=2)
     return _STATE["ok"]
 
 
 def supports(x_shape, w_shape, dtype) -> bool:
-    """Whether `conv_same` takes this convolution: float32, at most MAX_FEATURES maps in and
-    out. Static: read at trace time."""
-    return (jnp.dtype(dtype) == jnp.float32 and w_shape[2] <= MAX_FEATURES
-            and w_shape[3] <= MAX_FEATURES)
+    """Whether `conv_same` takes this convolution: float32, at most MAX_FEATURES maps out, and
+    at most MAX_FEATURES in or up to MAX_INPUT_FEATURES in that are not a multiple of 8 (where
+    XLA:CPU runs a convolution on YNNPACK at this kernel's rate or better, one-core probes:
+    24 or 32 maps to 16 at 75-98 GFLOP/s on either; 17, 18 or 31 maps in, XLA 29-58, this
+    kernel 69-82). Static: read at trace time."""
+    ci, co = w_shape[2], w_shape[3]
+    return (jnp.dtype(dtype) == jnp.float32 and co <= MAX_FEATURES
+            and (ci <= MAX_FEATURES or (ci <= MAX_INPUT_FEATURES and ci % 8 != 0)))
 
 
 def conv_same(x: jax.Array, w: jax.Array, dilation: int) -> jax.Array:
@@ -127,8 +144,9 @@ def conv_same(x: jax.Array, w: jax.Array, dilation: int) -> jax.Array:
     `available()` and `supports(...)`; no derivative of its own (dtrack.conv's custom VJP
     provides it)."""
     if not supports(x.shape, w.shape, x.dtype):
-        raise ValueError(f"dtrack.native.conv_same: needs float32 and at most {MAX_FEATURES} "
-                         f"maps in and out, got x {x.shape} {x.dtype}, w {w.shape}")
+        raise ValueError(f"dtrack.native.conv_same: needs float32, at most {MAX_FEATURES} maps "
+                         f"out and a number of maps in that `supports` takes, got x {x.shape} "
+                         f"{x.dtype}, w {w.shape}")
     call = jax.ffi.ffi_call(TARGET, jax.ShapeDtypeStruct(x.shape[:-1] + (w.shape[3],),
                                                          jnp.float32),
                             vmap_method="sequential")
@@ -152,3 +170,37 @@ def weight_gradient(x: jax.Array, g: jax.Array, k: int, dilation: int) -> jax.Ar
     call = jax.ffi.ffi_call(GRADIENT_TARGET, jax.ShapeDtypeStruct(
         (k, k, x.shape[-1], g.shape[-1]), jnp.float32), vmap_method="sequential")
     return call(x, g.astype(jnp.float32), k=np.int64(k), dilation=np.int64(dilation))
+
+
+def supports_one_map(x_shape, w_shape, dtype) -> bool:
+    """Whether `conv_one_map` (and `one_map_weight_gradient`) take this one: float32, one
+    output map, a number of input maps that divides 16, kernel side at most 11."""
+    return (jnp.dtype(dtype) == jnp.float32 and w_shape[3] == 1 and 16 % w_shape[2] == 0
+            and w_shape[0] <= 11)
+
+
+def conv_one_map(x: jax.Array, w: jax.Array, dilation: int) -> jax.Array:
+    """'Same' convolution to one map (the occupancy decoder), `(..., H, W, C)` with
+    `(k, k, C, 1)` -> `(..., H, W)`: the row of C-map pixels swept as flat 16-lane vectors,
+    each run of C lanes summed into its pixel. Needs `available()` and `supports_one_map`."""
+    if not supports_one_map(x.shape, w.shape, x.dtype) or x.shape[-1] != w.shape[2]:
+        raise ValueError(f"dtrack.native.conv_one_map: needs float32, w (k, k, C, 1) with C "
+                         f"dividing 16 and k <= 11, x (..., H, W, C), got x {x.shape} "
+                         f"{x.dtype}, w {w.shape}")
+    call = jax.ffi.ffi_call(ONE_MAP_TARGET, jax.ShapeDtypeStruct(x.shape[:-1], jnp.float32),
+                            vmap_method="sequential")
+    return call(x, w[..., 0].astype(jnp.float32), dilation=np.int64(dilation))
+
+
+def one_map_weight_gradient(x: jax.Array, g: jax.Array, k: int, dilation: int) -> jax.Array:
+    """The kernel gradient of `conv_one_map`: x `(..., H, W, C)`, g `(..., H, W)` ->
+    `(k, k, C, 1)`, `dw[a, b, c] = sum_{n,y,x} xpad[n, y + a d, x + b d, c] g[n, y, x]`."""
+    if (not supports_one_map(x.shape, (k, k, x.shape[-1], 1), x.dtype)
+            or x.shape[:-1] != g.shape):
+        raise ValueError(f"dtrack.native.one_map_weight_gradient: needs float32, C dividing "
+                         f"16, k <= 11 and g of x's shape without its maps, got x {x.shape} "
+                         f"{x.dtype}, g {g.shape}, k {k}")
+    call = jax.ffi.ffi_call(ONE_MAP_GRADIENT_TARGET, jax.ShapeDtypeStruct(
+        (k, k, x.shape[-1]), jnp.float32), vmap_method="sequential")
+    dw = call(x, g.astype(jnp.float32), k=np.int64(k), dilation=np.int64(dilation))
+    return dw[..., None]

@@ -103,8 +103,9 @@ class Config:
     torch_compile: bool = True
     """Also time torch.compile (minutes of compilation per row on a loaded core)."""
     native: bool = True
-    """Also time dtrack with its opt-in native kernels (`dtrack.native`, DTRACK_NATIVE_CONV=1),
-    where they build; columns `dtrack_native_s` and `native_*`."""
+    """Also time dtrack with its native kernels (`dtrack.native`, the default where they build;
+    DTRACK_NATIVE_CONV=1), columns `dtrack_native_s` and `native_*`. The `dtrack_*` columns and
+    the in-process tables are dtrack on XLA's kernels (DTRACK_NATIVE_CONV=0)."""
     core: int = -1
     """CPU core the one-thread subprocesses are pinned to; -1: the last one this process may use."""
     paper_rows: tuple[str, ...] = ("moving_sensor", "static_intersection", "drive", "recorded")
@@ -368,8 +369,8 @@ def _jax_session(spec: dict, params, batch) -> tuple[dict, dict, object]:
 
 
 def _native_on() -> bool:
-    """Whether this process traces dtrack.conv onto the native kernel (DTRACK_NATIVE_CONV=1 and
-    the kernel builds here)."""
+    """Whether this process traces dtrack.conv onto the native kernels (not DTRACK_NATIVE_CONV=0,
+    and the kernels build here)."""
     return bool(conv._NATIVE[0]) and native.available()
 
 
@@ -481,8 +482,10 @@ class _Worker:
 
 
 _ONE_THREAD = {
+    # dtrack on XLA's kernels; the native worker overrides DTRACK_NATIVE_CONV.
     "jax": {"XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen="
-                          "false intra_op_parallelism_threads=1").strip()},
+                          "false intra_op_parallelism_threads=1").strip(),
+            "DTRACK_NATIVE_CONV": "0"},
     # Inductor's on-disk caches off: the compile times are those of a first run.
     "torch": {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "TORCHINDUCTOR_FX_GRAPH_CACHE": "0",
               "TORCHINDUCTOR_AUTOGRAD_CACHE": "0"},
@@ -738,6 +741,12 @@ def _vs_pytorch(cfg: Config) -> tuple[dict, dict, dict]:
 
 
 def main(cfg: Config) -> dict:
+    # The in-process tables compare XLA-level formulations, so they run on XLA's kernels.
+    with conv.native_kernels(False):
+        return _main(cfg)
+
+
+def _main(cfg: Config) -> dict:
     t0 = time.perf_counter()
     tables = {}
     for size in cfg.sizes:

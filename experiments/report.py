@@ -567,7 +567,8 @@ def benchmark_vs_pytorch() -> str:
                  num(get(floor, name, "fraction"), 2), seconds(r.get("dtrack_glibc_default_s")),
                  num(r.get("keep_freed_memory_speedup"), 2) + "x"]
                 for name, r in vs.items() if isinstance(r, dict)]
-        out = table(["row (20 frames, one thread)", "dtrack", "PyTorch eager", "torch.compile",
+        out = table(["row (20 frames, one thread)", "dtrack, XLA's kernels (`DTRACK_NATIVE_CONV=0`)",
+                     "PyTorch eager", "torch.compile",
                      "speedup vs eager", "speedup vs compiled", "fraction of the FLOP floor",
                      "dtrack, glibc's default", "gain from kept memory"], rows)
         native = [[name, seconds(r.get("dtrack_native_s")), num(r.get("native_gain"), 2) + "x",
@@ -578,9 +579,9 @@ def benchmark_vs_pytorch() -> str:
                    else f"{r['native_loss_rel_diff']:.0e}"]
                   for name, r in vs.items() if isinstance(r, dict) and "dtrack_native_s" in r]
         if native:
-            out += ("\n\nWith the opt-in native kernels (`DTRACK_NATIVE_CONV=1`, "
-                    "`dtrack.conv.native_kernels()`), in the same run:\n\n" + table(
-                        ["row", "dtrack, native kernels", "gain over dtrack's default",
+            out += ("\n\nWith the native kernels (dtrack's default where they build; "
+                    "`DTRACK_NATIVE_CONV=1`), in the same run:\n\n" + table(
+                        ["row", "dtrack, native kernels", "gain over XLA's kernels",
                          "speedup vs eager", "speedup vs compiled", "fraction of the FLOP floor",
                          "loss, relative difference"], native))
         return out
@@ -678,15 +679,18 @@ def performance_summary() -> str:
     for label, key in (("GRU3_VO training step, 45 x 45 (chapter 5)", "gru3vo_45"),
                        ("GRU3DilConvBias_16 training step, 100 x 100 (chapter 4)", "dilbias16_100")):
         r1, r4 = vs.get(key + "_b1") or {}, vs.get(key + "_b4") or {}
-        rows.append([label, f"{seconds(r1.get('dtrack_s'))} / {seconds(r4.get('dtrack_s'))}",
-                     f"{num(r1.get('speedup'), 2)}x / {num(r4.get('speedup'), 2)}x",
-                     f"{num(r1.get('speedup_vs_compiled'), 2)}x / {num(r4.get('speedup_vs_compiled'), 2)}x"])
-        if "dtrack_native_s" in r1:
-            rows.append(["same, native kernels (`DTRACK_NATIVE_CONV=1`)",
+        xla = [f"{seconds(r1.get('dtrack_s'))} / {seconds(r4.get('dtrack_s'))}",
+               f"{num(r1.get('speedup'), 2)}x / {num(r4.get('speedup'), 2)}x",
+               f"{num(r1.get('speedup_vs_compiled'), 2)}x / {num(r4.get('speedup_vs_compiled'), 2)}x"]
+        if "dtrack_native_s" in r1:  # the default where the kernels build, XLA's below it
+            rows.append([label,
                          f"{seconds(r1.get('dtrack_native_s'))} / {seconds(r4.get('dtrack_native_s'))}",
                          f"{num(r1.get('native_speedup'), 2)}x / {num(r4.get('native_speedup'), 2)}x",
                          f"{num(r1.get('native_speedup_vs_compiled'), 2)}x / "
                          f"{num(r4.get('native_speedup_vs_compiled'), 2)}x"])
+            rows.append(["same, XLA's kernels (`DTRACK_NATIVE_CONV=0`)", *xla])
+        else:
+            rows.append([label, *xla])
     cs = get(gp, "tables", "cold_start", "n1000") or {}
     rows.append(["gpenv GP fit, N = 1000, second fresh process", seconds(cs.get("second_process_s")),
                  f"{num(cs.get('speedup_second_process'), 1)}x", "-"])

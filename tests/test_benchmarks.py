@@ -43,17 +43,22 @@ def test_benchmark_rejects_unknown_sizes():
 def test_op_kinds_finds_each_convolution_of_a_training_step_once():
     """GRU3_VO with 4 maps on 10 x 12: the compiled training step holds one forward, one
     input-gradient and one weight-gradient convolution per cell convolution (six: gates and
-    candidate of three layers; the decoder is a matrix product and counts as other work)."""
+    candidate of three layers; the decoder is a matrix product and counts as other work), on
+    XLA's kernels (the breakdown's worker; a native kernel is a custom call, other work)."""
     import collections
 
     import jax
     import numpy as np
 
+    from dtrack import conv
+
     cfg = with_features(dt.build("GRU3_VO", grid_shape=(10, 12)), 4, 3)
     params = dt.init_params(jax.random.key(0), cfg)
     batch = jax.tree.map(np.asarray, bt.synthetic_batch(cfg, 2, 4))
     step = jax.jit(jax.grad(lambda p, b: dt.sequence_loss(cfg, p, b)[0]))
-    kinds = bt.op_kinds(step.lower(params, batch).compile().as_text(), cfg.grid_shape)
+    with conv.native_kernels(False):
+        hlo = step.lower(params, batch).compile().as_text()
+    kinds = bt.op_kinds(hlo, cfg.grid_shape)
     counts = collections.Counter(kinds.values())
     assert counts["forward_conv"] == counts["input_grad_conv"] == counts["weight_grad_conv"] == 6
     assert counts["other"] > 0 and set(counts) == set(bt.BREAKDOWN)

@@ -1,6 +1,8 @@
-"""The opt-in native convolution kernel (dtrack.native, used by dtrack.conv.native_kernels):
-values and gradients against XLA's convolution, which shapes it takes, and the fallback where
-it cannot be built. Skipped where the kernel is unavailable (no AVX-512 or no compiler)."""
+"""The native convolution kernels (dtrack.native, dtrack.conv's default on CPU): values and
+gradients against XLA's convolution, which shapes they take, results independent of the thread
+count, and the fallback where they cannot be built. Skipped where the kernels are unavailable
+(no AVX-512 or no compiler)."""
+import re
 import warnings
 
 import jax
@@ -58,22 +60,89 @@ def test_native_weight_gradient_takes_up_to_32_output_maps_and_any_input_maps():
         native.weight_gradient(x, jnp.zeros((2, 14, 15, 33)), 3, 1)
 
 
-def test_wide_convolutions_keep_xla_and_default_traces_no_kernel():
-    """More than 16 maps in or out: XLA's convolution (YNNPACK is as fast there); outside
-    `native_kernels()` nothing traces to the kernel."""
-    x = jnp.ones((1, 8, 8, 18))
-    w = jnp.ones((3, 3, 18, 16))
-    assert not native.supports(x.shape, w.shape, x.dtype)
+def test_which_convolutions_the_kernel_takes_and_the_switch_off():
+    """At most 16 maps out; in, at most 16, or up to 64 that are not a multiple of 8 (XLA's
+    YNNPACK path is as fast for those); float32 only. Inside `native_kernels(False)` nothing
+    traces to the kernels."""
+    assert native.supports((1, 8, 8, 18), (3, 3, 18, 16), jnp.float32)
+    assert not native.supports((1, 8, 8, 32), (3, 3, 32, 16), jnp.float32)
+    assert not native.supports((1, 8, 8, 16), (3, 3, 16, 17), jnp.float32)
+    assert not native.supports((1, 8, 8, 66), (3, 3, 66, 16), jnp.float32)
     assert native.supports((1, 8, 8, 16), (3, 3, 16, 16), jnp.float32)
     assert not native.supports((1, 8, 8, 16), (3, 3, 16, 16), jnp.float64)
+    assert native.supports_one_map((1, 8, 8, 8), (7, 7, 8, 1), jnp.float32)
+    assert not native.supports_one_map((1, 8, 8, 12), (7, 7, 12, 1), jnp.float32)
+    x = jnp.ones((1, 8, 8, 32))
+    w = jnp.ones((3, 3, 32, 16))
     with conv.native_kernels():
         hlo = jax.jit(lambda x, w: conv.conv2d(x, w)).lower(x, w).as_text()
     assert native.TARGET not in hlo
-    hlo = jax.jit(jax.grad(lambda x, w: conv.conv2d((x,), w).sum(), argnums=(0, 1))).lower(
-        jnp.ones((1, 8, 8, 4)), jnp.ones((3, 3, 4, 4))).as_text()
-    assert native.TARGET not in hlo and native.GRADIENT_TARGET not in hlo
-    with pytest.raises(ValueError, match="at most 16"):
+    with conv.native_kernels(False):
+        hlo = jax.jit(jax.grad(lambda x, w, v: (conv.conv2d((x,), w).sum()
+                                                + conv.conv2d_one_map(x, v).sum()),
+                               argnums=(0, 1, 2))).lower(
+            jnp.ones((1, 8, 8, 4)), jnp.ones((3, 3, 4, 4)), jnp.ones((7, 7, 4, 1))).as_text()
+    assert "dtrack_conv" not in hlo
+    with pytest.raises(ValueError, match="at most 16 maps out"):
         native.conv_same(x, w, 1)
+
+
+@needs_kernel
+@pytest.mark.parametrize("shape,k,d", [((2, 11, 13, 16), 7, 1), ((3, 9, 31, 8), 5, 2),
+                                       ((1, 5, 7, 4), 3, 1), ((2, 2, 6, 5, 1), 7, 1),
+                                       ((1, 4, 3, 2), 3, 3)])
+def test_native_one_map_convolution_and_gradients_match_xla(shape, k, d):
+    """The decoder's convolution to one map: C in {1, 2, 4, 8, 16}, rows shorter and longer
+    than a sweep, leading dims, dilation larger than the grid."""
+    x = jax.random.normal(jax.random.key(0), shape)
+    w = jax.random.normal(jax.random.key(1), (k, k, shape[-1], 1))
+    want_y = conv.conv2d_reference(x, w, d)[..., 0]
+    assert rel(native.conv_one_map(x, w, d), want_y) < 1e-5
+
+    def loss(x, w, f):
+        return jnp.sum(jnp.sin(f(x, w)))
+
+    want = jax.grad(loss, argnums=(0, 1))(x, w, lambda x, w: conv.conv2d_reference(x, w, d)[..., 0])
+    with conv.native_kernels():
+        step = jax.jit(jax.grad(loss, argnums=(0, 1)), static_argnums=2)
+        f = lambda x, w: conv.conv2d_one_map(x, w, d)  # noqa: E731
+        got = step(x, w, f)
+        hlo = step.lower(x, w, f).as_text()
+    assert rel(got[0], want[0]) < 1e-5 and rel(got[1], want[1]) < 1e-5
+    targets = re.findall(r"dtrack_conv_\w+", hlo)  # forward, input and weight gradient
+    assert sorted(targets) == sorted([native.ONE_MAP_TARGET, native.TARGET,
+                                      native.ONE_MAP_GRADIENT_TARGET]), targets
+
+
+@needs_kernel
+def test_results_do_not_depend_on_the_thread_count(tmp_path):
+    """The kernels split their work over XLA's thread pool: bit for bit the same outputs with
+    one thread (a child pinned to one core) as with this process's threads."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys, numpy as np, jax\n"
+            "from dtrack import native\n"
+            "assert native.available()\n"
+            "x = jax.random.normal(jax.random.key(0), (3, 40, 37, 16))\n"
+            "w = jax.random.normal(jax.random.key(1), (5, 5, 16, 8))\n"
+            "v = jax.random.normal(jax.random.key(2), (7, 7, 16, 1))\n"
+            "g = jax.random.normal(jax.random.key(3), (3, 40, 37, 8))\n"
+            "out = [native.conv_same(x, w, 1), native.weight_gradient(x, g, 5, 2),\n"
+            "       native.conv_one_map(x, v, 1), native.one_map_weight_gradient(x, g[..., 0], 7, 1)]\n"
+            "np.savez(sys.argv[1], *[np.asarray(o) for o in out])\n")
+    cores = sorted(os.sched_getaffinity(0))
+    runs = {"one": [cores[0]], "all": cores}
+    for name, mask in runs.items():
+        pin = f"import os; os.sched_setaffinity(0, {mask})\n"
+        out = subprocess.run([sys.executable, "-c", pin + code, str(tmp_path / name)],
+                             capture_output=True, text=True, timeout=300,
+                             env={**os.environ, "JAX_PLATFORMS": "cpu"})
+        assert out.returncode == 0, out.stderr[-2000:]
+    one, every = np.load(tmp_path / "one.npz"), np.load(tmp_path / "all.npz")
+    for key in one.files:
+        np.testing.assert_array_equal(one[key], every[key])
 
 
 @needs_kernel
@@ -103,7 +172,10 @@ def test_without_a_compiler_the_kernel_is_off_with_a_warning(monkeypatch):
     monkeypatch.setattr(native, "_cpu_flags", lambda: {"avx512f"})
     monkeypatch.setattr(native.platform, "system", lambda: "Linux")
     monkeypatch.setattr(native.platform, "machine", lambda: "x86_64")
-    with pytest.warns(RuntimeWarning, match="no C.. compiler"):
+    with warnings.catch_warnings():  # the default use: falls back without a word
+        warnings.simplefilter("error")
+        assert native.available(quiet=True) is False
+    with pytest.warns(RuntimeWarning, match="no C.. compiler"):  # asked for: says why, once
         assert native.available() is False
     x = jax.random.normal(jax.random.key(0), (1, 9, 9, 4))
     w = jax.random.normal(jax.random.key(1), (3, 3, 4, 5))
@@ -126,6 +198,7 @@ def test_a_failed_build_is_reported_and_falls_back(monkeypatch, tmp_path):
     assert not list(tmp_path.glob("*.so"))
 
 
+@needs_kernel
 def test_data_parallel_over_several_devices_warns_that_native_kernels_gather(tmp_path):
     """Two CPU devices (a child process: the count is fixed when jax starts)."""
     import os
@@ -151,7 +224,7 @@ def test_data_parallel_over_several_devices_warns_that_native_kernels_gather(tmp
 
 
 def test_the_environment_switch_takes_0_or_1_and_names_itself_otherwise():
-    assert conv.native_from_env(None) is False and conv.native_from_env("") is False
+    assert conv.native_from_env(None) is True and conv.native_from_env("") is True
     assert conv.native_from_env("0") is False and conv.native_from_env("1") is True
     with pytest.raises(ValueError, match="DTRACK_NATIVE_CONV must be 0 or 1.*'yes'"):
         conv.native_from_env("yes")

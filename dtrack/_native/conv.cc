@@ -1,4 +1,5 @@
-// Direct 'same' 2-D convolution, NHWC input, HWIO kernel, float32, AVX-512, one thread.
+// Direct 'same' 2-D convolution, NHWC input, HWIO kernel, float32, AVX-512, on XLA's
+// intra-op thread pool (the caller's thread alone where the pool has one thread).
 //
 // Used by dtrack.conv for convolutions with at most 16 input and output maps, which XLA:CPU
 // hands to Eigen's generic kernel at a third to a half of this kernel's rate (see
@@ -9,8 +10,11 @@
 #include <immintrin.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cstdint>
 #include <cstring>
+#include <memory>
+#include <thread>
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
@@ -19,14 +23,46 @@ namespace ffi = xla::ffi;
 
 namespace {
 
-// x (H, W, C) -> zero-padded (H + 2p, W + 2p, Cp), Cp >= C (extra maps zero).
-void PadImage(const float* x, int64_t H, int64_t W, int64_t C, int64_t Cp, int64_t p,
-              std::vector<float>& xp) {
+// Runs fn(0) .. fn(n - 1), spread over `pool`'s threads when the work is worth it. The caller
+// takes chunks too, and only waits for chunks other threads are running: XLA may run a
+// scheduled task late, in the caller's thread, or never in parallel, so none is waited for
+// before it starts. A helper that starts after every chunk is taken touches only `state`.
+// Each chunk writes its own outputs, so the results do not depend on the thread count.
+template <typename F>
+void ParallelFor(ffi::ThreadPool& pool, int64_t n, double flops, const F& fn) {
+  constexpr double kMinFlopsPerThread = 4e6;  // below this, scheduling costs more than it saves
+  const int64_t threads = std::min<int64_t>(
+      {pool.num_threads(), n, static_cast<int64_t>(flops / kMinFlopsPerThread)});
+  if (threads <= 1) {
+    for (int64_t i = 0; i < n; ++i) fn(i);
+    return;
+  }
+  struct State {
+    std::atomic<int64_t> next{0}, done{0};
+  };
+  auto state = std::make_shared<State>();
+  const F* f = &fn;
+  auto work = [state, n, f]() {
+    for (int64_t i; (i = state->next.fetch_add(1)) < n;) {
+      (*f)(i);
+      state->done.fetch_add(1, std::memory_order_release);
+    }
+  };
+  for (int64_t t = 1; t < threads; ++t) pool.Schedule([work] { work(); });
+  work();
+  while (state->done.load(std::memory_order_acquire) < n) std::this_thread::yield();
+}
+
+// Rows r0 .. r1 - 1 of x (H, W, C) zero-padded by p on every side, with Cp >= C maps (extra
+// maps zero): rows r0 .. r1 - 1 of the (H + 2p, W + 2p, Cp) padded image, into xp.
+void PadRows(const float* x, int64_t H, int64_t W, int64_t C, int64_t Cp, int64_t p,
+             int64_t r0, int64_t r1, std::vector<float>& xp) {
   const int64_t Wp = W + 2 * p;
-  xp.assign((H + 2 * p) * Wp * Cp, 0.f);
-  for (int64_t i = 0; i < H; ++i)
+  xp.assign((r1 - r0) * Wp * Cp, 0.f);
+  for (int64_t r = std::max(r0, p); r < std::min(r1, H + p); ++r)
     for (int64_t j = 0; j < W; ++j)
-      std::memcpy(&xp[((i + p) * Wp + j + p) * Cp], x + (i * W + j) * C, C * sizeof(float));
+      std::memcpy(&xp[((r - r0) * Wp + j + p) * Cp], x + ((r - p) * W + j) * C,
+                  C * sizeof(float));
 }
 
 // Up to 16 output maps: weights padded to 16 per (tap, input map). `offsets[t]` is tap t's
@@ -87,8 +123,8 @@ inline void Block8(const float* __restrict xp, int64_t Ci, const float* __restri
 }
 
 template <bool kPairs>
-void Convolve(const float* x, const float* w, float* y, int64_t N, int64_t H, int64_t W,
-              int64_t Ci, int64_t Co, int64_t k, int64_t d) {
+void Convolve(ffi::ThreadPool& pool, const float* x, const float* w, float* y, int64_t N,
+              int64_t H, int64_t W, int64_t Ci, int64_t Co, int64_t k, int64_t d) {
   constexpr int XB = kPairs ? 12 : 14;
   const int64_t Cp = kPairs ? (Ci + 1) / 2 * 2 : Ci;  // input maps as stored, padded
   // Weights rearranged once per call: (tap, ci, 16) or (tap, ci / 2, 2 * co + ci % 2).
@@ -107,12 +143,16 @@ void Convolve(const float* x, const float* w, float* y, int64_t N, int64_t H, in
   std::vector<int64_t> offsets(k * k);
   for (int64_t a = 0; a < k; ++a)
     for (int64_t b = 0; b < k; ++b) offsets[a * k + b] = (a * d * Wp + b * d) * Cp;
-  std::vector<float> xp;
-  for (int64_t n = 0; n < N; ++n) {
-    PadImage(x + n * H * W * Ci, H, W, Ci, Cp, p, xp);
-    for (int64_t i = 0; i < H; ++i) {
+  // Chunks of kRows output rows of one image, each padding the input rows it reads.
+  constexpr int64_t kRows = 8;
+  const int64_t blocks = (H + kRows - 1) / kRows;
+  ParallelFor(pool, N * blocks, 2.0 * N * H * W * Ci * Co * k * k, [&](int64_t c) {
+    const int64_t n = c / blocks, i0 = c % blocks * kRows, i1 = std::min(H, i0 + kRows);
+    thread_local std::vector<float> xp;
+    PadRows(x + n * H * W * Ci, H, W, Ci, Cp, p, i0, i1 + 2 * p, xp);
+    for (int64_t i = i0; i < i1; ++i) {
       float* yr = y + (n * H + i) * W * Co;
-      const float* xr = xp.data() + i * Wp * Cp;
+      const float* xr = xp.data() + (i - i0) * Wp * Cp;
       int64_t j = 0;
       for (; j + XB <= W; j += XB) {
         if (kPairs)
@@ -127,15 +167,15 @@ void Convolve(const float* x, const float* w, float* y, int64_t N, int64_t H, in
           Block16<1>(xr + j * Cp, Cp, wr.data(), offsets.data(), k * k, yr + j * Co, Co, mask);
       }
     }
-  }
+  });
 }
 
 ffi::Error ConvSame(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w,
-                    ffi::ResultBuffer<ffi::F32> y, int64_t dilation) {
+                    ffi::ResultBuffer<ffi::F32> y, int64_t dilation, ffi::ThreadPool pool) {
   const auto xd = x.dimensions();
   const auto wd = w.dimensions();
   if (xd.size() < 3 || wd.size() != 4 || wd[0] != wd[1] || wd[0] % 2 == 0 ||
-      wd[2] != xd[xd.size() - 1] || wd[3] < 1 || wd[3] > 16 || wd[2] > 16 || dilation < 1)
+      wd[2] != xd[xd.size() - 1] || wd[3] < 1 || wd[3] > 16 || wd[2] > 64 || dilation < 1)
     return ffi::Error::InvalidArgument(
         "dtrack conv: x (..., H, W, C_in) and w (k, k, C_in, C_out), k odd, C_in and C_out "
         "at most 16, dilation >= 1");
@@ -143,10 +183,10 @@ ffi::Error ConvSame(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w,
   for (size_t i = 0; i + 3 < xd.size(); ++i) N *= xd[i];
   const int64_t H = xd[xd.size() - 3], W = xd[xd.size() - 2], Ci = wd[2], Co = wd[3];
   if (Co <= 8)
-    Convolve<true>(x.typed_data(), w.typed_data(), y->typed_data(), N, H, W, Ci, Co, wd[0],
+    Convolve<true>(pool, x.typed_data(), w.typed_data(), y->typed_data(), N, H, W, Ci, Co, wd[0],
                    dilation);
   else
-    Convolve<false>(x.typed_data(), w.typed_data(), y->typed_data(), N, H, W, Ci, Co, wd[0],
+    Convolve<false>(pool, x.typed_data(), w.typed_data(), y->typed_data(), N, H, W, Ci, Co, wd[0],
                     dilation);
   return ffi::Error::Success();
 }
@@ -197,30 +237,34 @@ void WGradBlock(const float* xp, int64_t Wp, int64_t Ci, int64_t ci0, const floa
   }
 }
 
-// Zero `dw`, then for every image (padded to Cp maps) and tap call
-// `sweep(padded image, g of the image, offset of the tap in the padded image, dw of the tap)`.
+// Zero `dw`, then for every image (in order) and tap call `sweep(image padded to Cp maps,
+// g of the image, offset of the tap in the padded image, dw of the tap)`. The taps are split
+// into one contiguous range per thread, each thread padding every image itself (so that the
+// image it sweeps stays in its cache); each tap's sum runs over the images in order.
 template <typename Sweep>
-void ForEachImageAndTap(const float* x, const float* g, float* dw, int64_t N, int64_t H,
-                        int64_t W, int64_t Ci, int64_t Cp, int64_t Co, int64_t k, int64_t d,
-                        Sweep sweep) {
-  const int64_t p = d * (k / 2), Wp = W + 2 * p;
-  std::fill(dw, dw + k * k * Ci * Co, 0.f);
-  std::vector<float> xp;
-  for (int64_t n = 0; n < N; ++n) {
-    PadImage(x + n * H * W * Ci, H, W, Ci, Cp, p, xp);
-    const float* gn = g + n * H * W * Co;
-    for (int64_t a = 0; a < k; ++a)
-      for (int64_t b = 0; b < k; ++b)
-        sweep(xp.data(), gn, (a * d * Wp + b * d) * Cp, dw + (a * k + b) * Ci * Co);
-  }
+void ForEachImageAndTap(ffi::ThreadPool& pool, const float* x, const float* g, float* dw,
+                        int64_t N, int64_t H, int64_t W, int64_t Ci, int64_t Cp, int64_t Co,
+                        int64_t k, int64_t d, const Sweep& sweep) {
+  const int64_t p = d * (k / 2), Wp = W + 2 * p, taps = k * k;
+  std::fill(dw, dw + taps * Ci * Co, 0.f);
+  const int64_t ranges = std::min<int64_t>(taps, std::max<int64_t>(1, pool.num_threads()));
+  ParallelFor(pool, ranges, 2.0 * N * H * W * Ci * Co * taps, [&](int64_t r) {
+    thread_local std::vector<float> xp;
+    for (int64_t n = 0; n < N; ++n) {
+      PadRows(x + n * H * W * Ci, H, W, Ci, Cp, p, 0, H + 2 * p, xp);
+      for (int64_t t = r * taps / ranges; t < (r + 1) * taps / ranges; ++t)
+        sweep(xp.data(), g + n * H * W * Co, (t / k * d * Wp + t % k * d) * Cp,
+              dw + t * Ci * Co);
+    }
+  });
 }
 
 template <int NV, int CB>
-void WGrad(const float* x, const float* g, float* dw, int64_t N, int64_t H, int64_t W,
-           int64_t Ci, int64_t Co, int64_t k, int64_t d) {
+void WGrad(ffi::ThreadPool& pool, const float* x, const float* g, float* dw, int64_t N,
+           int64_t H, int64_t W, int64_t Ci, int64_t Co, int64_t k, int64_t d) {
   const __mmask16 last = static_cast<__mmask16>((1u << (Co - (NV - 1) * 16)) - 1);
   const int64_t Wp = W + 2 * d * (k / 2);
-  ForEachImageAndTap(x, g, dw, N, H, W, Ci, Ci, Co, k, d,
+  ForEachImageAndTap(pool, x, g, dw, N, H, W, Ci, Ci, Co, k, d,
                      [&](const float* xp, const float* gn, int64_t off, float* dwt) {
     int64_t ci0 = 0;
     for (; Ci - ci0 >= CB; ci0 += CB)
@@ -275,10 +319,10 @@ void WGradBlock8(const float* xp, int64_t Wp, int64_t Cp, int64_t Ci, int64_t c0
   }
 }
 
-void WGrad8(const float* x, const float* g, float* dw, int64_t N, int64_t H, int64_t W,
-            int64_t Ci, int64_t Co, int64_t k, int64_t d) {
+void WGrad8(ffi::ThreadPool& pool, const float* x, const float* g, float* dw, int64_t N,
+            int64_t H, int64_t W, int64_t Ci, int64_t Co, int64_t k, int64_t d) {
   const int64_t Wp = W + 2 * d * (k / 2), Cp = (Ci + 1) / 2 * 2, pairs = Cp / 2;
-  ForEachImageAndTap(x, g, dw, N, H, W, Ci, Cp, Co, k, d,
+  ForEachImageAndTap(pool, x, g, dw, N, H, W, Ci, Cp, Co, k, d,
                      [&](const float* xd, const float* gn, int64_t off, float* dwt) {
     int64_t c0 = 0;
     for (; pairs - c0 >= 8; c0 += 8)
@@ -297,7 +341,8 @@ void WGrad8(const float* x, const float* g, float* dw, int64_t N, int64_t H, int
 }
 
 ffi::Error WeightGradient(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> g,
-                          ffi::ResultBuffer<ffi::F32> dw, int64_t k, int64_t dilation) {
+                          ffi::ResultBuffer<ffi::F32> dw, int64_t k, int64_t dilation,
+                          ffi::ThreadPool pool) {
   const auto xd = x.dimensions();
   const auto gd = g.dimensions();
   const size_t r = xd.size();
@@ -312,13 +357,188 @@ ffi::Error WeightGradient(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> g,
   for (size_t i = 0; i + 3 < r; ++i) N *= xd[i];
   const int64_t H = xd[r - 3], W = xd[r - 2], Ci = xd[r - 1], Co = gd[r - 1];
   if (Co <= 8)
-    WGrad8(x.typed_data(), g.typed_data(), dw->typed_data(), N, H, W, Ci, Co, k, dilation);
+    WGrad8(pool, x.typed_data(), g.typed_data(), dw->typed_data(), N, H, W, Ci, Co, k, dilation);
   else if (Co <= 16)
-    WGrad<1, 16>(x.typed_data(), g.typed_data(), dw->typed_data(), N, H, W, Ci, Co, k,
+    WGrad<1, 16>(pool, x.typed_data(), g.typed_data(), dw->typed_data(), N, H, W, Ci, Co, k,
                  dilation);
   else
-    WGrad<2, 12>(x.typed_data(), g.typed_data(), dw->typed_data(), N, H, W, Ci, Co, k,
+    WGrad<2, 12>(pool, x.typed_data(), g.typed_data(), dw->typed_data(), N, H, W, Ci, Co, k,
                  dilation);
+  return ffi::Error::Success();
+}
+
+// ---- one output map (the occupancy decoder): y[n, i, j] = sum_{a,b,c} xpad[n, i + a d,
+// j + b d, c] w[a, b, c], for C dividing 16. A padded row of x is W * C consecutive floats, and
+// flat index q of the output row reads flat index q + b d C of padded row i + a d with weight
+// w[a, b, q % C]: so the row is swept in 16-lane vectors, one tiled weight vector per tap,
+// and each run of C lanes is summed into one output pixel at the end (a butterfly of lane
+// permutations, then the first lane of each run stored).
+constexpr int kOneMapVectors = 8;  // accumulators per sweep
+
+// Every lane of each run of C lanes (C a power of two) replaced by the run's sum.
+inline __m512 RunSums(__m512 v, int64_t C) {
+  const __m512i lane = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
+  for (int s = 1; s < C; s *= 2)
+    v = _mm512_add_ps(v, _mm512_permutexvar_ps(_mm512_xor_si512(lane, _mm512_set1_epi32(s)), v));
+  return v;
+}
+
+template <int NV>
+inline void OneMapBlock(const float* __restrict xr, const float* __restrict wt,
+                        const int64_t* __restrict offsets, int64_t taps, int64_t left,
+                        int64_t C, __mmask16 heads, float* __restrict out) {
+  __m512 acc[NV];
+#pragma GCC unroll 8
+  for (int v = 0; v < NV; ++v) acc[v] = _mm512_setzero_ps();
+  const __mmask16 tail = static_cast<__mmask16>((1u << (left - 16 * (NV - 1))) - 1);
+  for (int64_t t = 0; t < taps; ++t) {
+    const __m512 wv = _mm512_loadu_ps(wt + t * 16);
+    const float* __restrict xb = xr + offsets[t];
+#pragma GCC unroll 8
+    for (int v = 0; v < NV - 1; ++v)
+      acc[v] = _mm512_fmadd_ps(_mm512_loadu_ps(xb + 16 * v), wv, acc[v]);
+    acc[NV - 1] = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(tail, xb + 16 * (NV - 1)), wv,
+                                  acc[NV - 1]);
+  }
+  // (compressed in a register, then stored: a compressing store to memory is slow on Zen 4)
+  const int64_t per = 16 / C;  // output pixels per vector
+  const __mmask16 first = static_cast<__mmask16>((1u << per) - 1);
+#pragma GCC unroll 8
+  for (int v = 0; v < NV - 1; ++v)
+    _mm512_mask_storeu_ps(out + v * per, first,
+                          _mm512_maskz_compress_ps(heads, RunSums(acc[v], C)));
+  const int64_t last = (left - 16 * (NV - 1)) / C;
+  _mm512_mask_storeu_ps(out + (NV - 1) * per, static_cast<__mmask16>((1u << last) - 1),
+                        _mm512_maskz_compress_ps(heads, RunSums(acc[NV - 1], C)));
+}
+
+void OneMap(ffi::ThreadPool& pool, const float* x, const float* w, float* y, int64_t N,
+            int64_t H, int64_t W, int64_t C, int64_t k, int64_t d) {
+  const int64_t p = d * (k / 2), Wp = W + 2 * p, taps = k * k, row = Wp * C, len = W * C;
+  std::vector<float> wt(taps * 16);  // tap t's weights tiled over the 16 lanes
+  for (int64_t t = 0; t < taps; ++t)
+    for (int l = 0; l < 16; ++l) wt[t * 16 + l] = w[t * C + l % C];
+  std::vector<int64_t> offsets(taps);
+  for (int64_t t = 0; t < taps; ++t) offsets[t] = (t / k) * d * row + (t % k) * d * C;
+  __mmask16 heads = 0;  // the first lane of every run of C
+  for (int l = 0; l < 16; l += C) heads |= static_cast<__mmask16>(1u << l);
+  constexpr int64_t kRows = 8;
+  const int64_t blocks = (H + kRows - 1) / kRows;
+  ParallelFor(pool, N * blocks, 2.0 * N * H * W * C * taps, [&](int64_t chunk) {
+    const int64_t n = chunk / blocks, i0 = chunk % blocks * kRows, i1 = std::min(H, i0 + kRows);
+    thread_local std::vector<float> xp;
+    PadRows(x + n * H * W * C, H, W, C, C, p, i0, i1 + 2 * p, xp);
+    for (int64_t i = i0; i < i1; ++i) {
+      const float* xr = xp.data() + (i - i0) * row;
+      float* yr = y + (n * H + i) * W;
+      int64_t q = 0;
+      for (; len - q >= 16 * kOneMapVectors; q += 16 * kOneMapVectors)
+        OneMapBlock<kOneMapVectors>(xr + q, wt.data(), offsets.data(), taps,
+                                    16 * kOneMapVectors, C, heads, yr + q / C);
+      for (; q < len; q += 16)
+        OneMapBlock<1>(xr + q, wt.data(), offsets.data(), taps, std::min<int64_t>(16, len - q),
+                       C, heads, yr + q / C);
+    }
+  });
+}
+
+// dw[a, b, c] = sum_{n,i,j} xpad[n, i + a d, j + b d, c] g[n, i, j]: per image and row of taps,
+// one sweep of each row with g expanded to C lanes per pixel, the K taps of the row in K
+// accumulators (lane l holds map l % C), folded at the end.
+template <int K>
+void OneMapGradientRows(const float* __restrict xp, const float* __restrict ge, int64_t row,
+                        int64_t len, int64_t H, int64_t shift, int64_t drow, float* lanes) {
+  __m512 acc[K];
+#pragma GCC unroll 16
+  for (int b = 0; b < K; ++b) acc[b] = _mm512_setzero_ps();
+  for (int64_t i = 0; i < H; ++i) {
+    const float* __restrict xr = xp + i * row + drow;
+    const float* __restrict gr = ge + i * len;
+    int64_t q = 0;
+    for (; q + 16 <= len; q += 16) {
+      const __m512 gv = _mm512_loadu_ps(gr + q);
+#pragma GCC unroll 16
+      for (int b = 0; b < K; ++b)
+        acc[b] = _mm512_fmadd_ps(_mm512_loadu_ps(xr + q + b * shift), gv, acc[b]);
+    }
+    if (q < len) {
+      const __mmask16 m = static_cast<__mmask16>((1u << (len - q)) - 1);
+      const __m512 gv = _mm512_maskz_loadu_ps(m, gr + q);
+#pragma GCC unroll 16
+      for (int b = 0; b < K; ++b)
+        acc[b] = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(m, xr + q + b * shift), gv, acc[b]);
+    }
+  }
+#pragma GCC unroll 16
+  for (int b = 0; b < K; ++b) _mm512_storeu_ps(lanes + 16 * b, acc[b]);
+}
+
+void OneMapWeightGradient(ffi::ThreadPool& pool, const float* x, const float* g, float* dw,
+                          int64_t N, int64_t H, int64_t W, int64_t C, int64_t k, int64_t d) {
+  const int64_t p = d * (k / 2), Wp = W + 2 * p, row = Wp * C, len = W * C;
+  std::fill(dw, dw + k * k * C, 0.f);
+  const int64_t ranges = std::min<int64_t>(k, std::max<int64_t>(1, pool.num_threads()));
+  ParallelFor(pool, ranges, 2.0 * N * H * W * C * k * k, [&](int64_t r) {
+    thread_local std::vector<float> xp, ge, lanes;
+    ge.resize(H * len);
+    lanes.resize(16 * k);
+    for (int64_t n = 0; n < N; ++n) {
+      PadRows(x + n * H * W * C, H, W, C, C, p, 0, H + 2 * p, xp);
+      const float* gn = g + n * H * W;
+      for (int64_t q = 0; q < H * W; ++q)
+        std::fill(ge.begin() + q * C, ge.begin() + (q + 1) * C, gn[q]);
+      for (int64_t a = r * k / ranges; a < (r + 1) * k / ranges; ++a) {
+        const int64_t drow = a * d * row;
+        switch (k) {
+          case 1: OneMapGradientRows<1>(xp.data(), ge.data(), row, len, H, d * C, drow, lanes.data()); break;
+          case 3: OneMapGradientRows<3>(xp.data(), ge.data(), row, len, H, d * C, drow, lanes.data()); break;
+          case 5: OneMapGradientRows<5>(xp.data(), ge.data(), row, len, H, d * C, drow, lanes.data()); break;
+          case 7: OneMapGradientRows<7>(xp.data(), ge.data(), row, len, H, d * C, drow, lanes.data()); break;
+          case 9: OneMapGradientRows<9>(xp.data(), ge.data(), row, len, H, d * C, drow, lanes.data()); break;
+          case 11: OneMapGradientRows<11>(xp.data(), ge.data(), row, len, H, d * C, drow, lanes.data()); break;
+          default: return;  // rejected by OneMapGradient
+        }
+        for (int64_t b = 0; b < k; ++b)
+          for (int l = 0; l < 16; ++l) dw[(a * k + b) * C + l % C] += lanes[16 * b + l];
+      }
+    }
+  });
+}
+
+ffi::Error ConvOneMap(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w,
+                      ffi::ResultBuffer<ffi::F32> y, int64_t dilation, ffi::ThreadPool pool) {
+  const auto xd = x.dimensions();
+  const auto wd = w.dimensions();
+  const size_t r = xd.size();
+  if (r < 3 || wd.size() != 3 || wd[0] != wd[1] || wd[0] % 2 == 0 || wd[2] != xd[r - 1] ||
+      16 % wd[2] != 0 || dilation < 1)
+    return ffi::Error::InvalidArgument(
+        "dtrack one-map conv: x (..., H, W, C) and w (k, k, C), k odd, C dividing 16, "
+        "dilation >= 1");
+  int64_t N = 1;
+  for (size_t i = 0; i + 3 < r; ++i) N *= xd[i];
+  OneMap(pool, x.typed_data(), w.typed_data(), y->typed_data(), N, xd[r - 3], xd[r - 2],
+         wd[2], wd[0], dilation);
+  return ffi::Error::Success();
+}
+
+ffi::Error OneMapGradient(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> g,
+                          ffi::ResultBuffer<ffi::F32> dw, int64_t k, int64_t dilation,
+                          ffi::ThreadPool pool) {
+  const auto xd = x.dimensions();
+  const auto gd = g.dimensions();
+  const size_t r = xd.size();
+  bool ok = r >= 3 && gd.size() == r - 1 && k >= 1 && k % 2 == 1 && k <= 11 && dilation >= 1 &&
+            16 % xd[r - 1] == 0;
+  for (size_t i = 0; ok && i + 1 < r; ++i) ok = xd[i] == gd[i];
+  if (!ok)
+    return ffi::Error::InvalidArgument(
+        "dtrack one-map weight gradient: x (..., H, W, C) and g (..., H, W), C dividing 16, "
+        "k odd and at most 11, dilation >= 1");
+  int64_t N = 1;
+  for (size_t i = 0; i + 3 < r; ++i) N *= xd[i];
+  OneMapWeightGradient(pool, x.typed_data(), g.typed_data(), dw->typed_data(), N, xd[r - 3],
+                       xd[r - 2], xd[r - 1], k, dilation);
   return ffi::Error::Success();
 }
 
@@ -329,7 +549,8 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(DtrackConvSame, ConvSame,
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Attr<int64_t>("dilation"));
+                                  .Attr<int64_t>("dilation")
+                                  .Ctx<ffi::ThreadPool>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DtrackConvWeightGradient, WeightGradient,
                               ffi::Ffi::Bind()
@@ -337,4 +558,22 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(DtrackConvWeightGradient, WeightGradient,
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Attr<int64_t>("k")
-                                  .Attr<int64_t>("dilation"));
+                                  .Attr<int64_t>("dilation")
+                                  .Ctx<ffi::ThreadPool>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DtrackConvOneMap, ConvOneMap,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Attr<int64_t>("dilation")
+                                  .Ctx<ffi::ThreadPool>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DtrackConvOneMapGradient, OneMapGradient,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Attr<int64_t>("k")
+                                  .Attr<int64_t>("dilation")
+                                  .Ctx<ffi::ThreadPool>());
