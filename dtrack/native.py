@@ -28,10 +28,13 @@ import shutil
 import subprocess
 import tempfile
 import warnings
+from functools import partial
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental.custom_partitioning import custom_partitioning
+from jax.sharding import NamedSharding, PartitionSpec
 
 MAX_FEATURES = 16
 """`conv_same` takes convolutions with at most this many output maps, and as many input maps or
@@ -147,10 +150,14 @@ def conv_same(x: jax.Array, w: jax.Array, dilation: int) -> jax.Array:
         raise ValueError(f"dtrack.native.conv_same: needs float32, at most {MAX_FEATURES} maps "
                          f"out and a number of maps in that `supports` takes, got x {x.shape} "
                          f"{x.dtype}, w {w.shape}")
+    return _per_shard(_conv_same_split, _conv_same, x, w.astype(jnp.float32), dilation)
+
+
+def _conv_same(dilation, x, w):
     call = jax.ffi.ffi_call(TARGET, jax.ShapeDtypeStruct(x.shape[:-1] + (w.shape[3],),
                                                          jnp.float32),
                             vmap_method="sequential")
-    return call(x, w.astype(jnp.float32), dilation=np.int64(dilation))
+    return call(x, w, dilation=np.int64(dilation))
 
 
 def supports_gradient(x_shape, g_shape, dtype) -> bool:
@@ -167,9 +174,14 @@ def weight_gradient(x: jax.Array, g: jax.Array, k: int, dilation: int) -> jax.Ar
         raise ValueError(f"dtrack.native.weight_gradient: needs float32, the same leading dims "
                          f"and at most {MAX_GRADIENT_FEATURES} output maps, got x {x.shape} "
                          f"{x.dtype}, g {g.shape}")
+    return _per_shard(_weight_gradient_split, _weight_gradient, x, g.astype(jnp.float32), k,
+                      dilation, summed=True)
+
+
+def _weight_gradient(k, dilation, x, g):
     call = jax.ffi.ffi_call(GRADIENT_TARGET, jax.ShapeDtypeStruct(
         (k, k, x.shape[-1], g.shape[-1]), jnp.float32), vmap_method="sequential")
-    return call(x, g.astype(jnp.float32), k=np.int64(k), dilation=np.int64(dilation))
+    return call(x, g, k=np.int64(k), dilation=np.int64(dilation))
 
 
 def supports_one_map(x_shape, w_shape, dtype) -> bool:
@@ -187,9 +199,13 @@ def conv_one_map(x: jax.Array, w: jax.Array, dilation: int) -> jax.Array:
         raise ValueError(f"dtrack.native.conv_one_map: needs float32, w (k, k, C, 1) with C "
                          f"dividing 16 and k <= 11, x (..., H, W, C), got x {x.shape} "
                          f"{x.dtype}, w {w.shape}")
+    return _per_shard(_one_map_split, _one_map, x, w[..., 0].astype(jnp.float32), dilation)
+
+
+def _one_map(dilation, x, w):
     call = jax.ffi.ffi_call(ONE_MAP_TARGET, jax.ShapeDtypeStruct(x.shape[:-1], jnp.float32),
                             vmap_method="sequential")
-    return call(x, w[..., 0].astype(jnp.float32), dilation=np.int64(dilation))
+    return call(x, w, dilation=np.int64(dilation))
 
 
 def one_map_weight_gradient(x: jax.Array, g: jax.Array, k: int, dilation: int) -> jax.Array:
@@ -200,7 +216,79 @@ def one_map_weight_gradient(x: jax.Array, g: jax.Array, k: int, dilation: int) -
         raise ValueError(f"dtrack.native.one_map_weight_gradient: needs float32, C dividing "
                          f"16, k <= 11 and g of x's shape without its maps, got x {x.shape} "
                          f"{x.dtype}, g {g.shape}, k {k}")
+    return _per_shard(_one_map_gradient_split, _one_map_gradient, x, g.astype(jnp.float32), k,
+                      dilation, summed=True)[..., None]
+
+
+def _one_map_gradient(k, dilation, x, g):
     call = jax.ffi.ffi_call(ONE_MAP_GRADIENT_TARGET, jax.ShapeDtypeStruct(
         (k, k, x.shape[-1]), jnp.float32), vmap_method="sequential")
-    dw = call(x, g.astype(jnp.float32), k=np.int64(k), dilation=np.int64(dilation))
-    return dw[..., None]
+    return call(x, g, k=np.int64(k), dilation=np.int64(dilation))
+
+
+# ----------------------------------------------------------------------------- several devices
+# XLA cannot split a custom call over a mesh: it would gather the whole batch onto every device.
+# With more than one device the calls go through `custom_partitioning`, which runs each on its
+# device's share of the (leading) batch axis, the weights replicated, and sums the weight
+# gradients over the shards (an all-reduce). With one device the plain call is traced.
+def _lead_axes(shape):
+    spec = getattr(shape.sharding, "spec", None)
+    return spec[0] if spec is not None and len(spec) else None
+
+
+def _batch_split(local, batched: tuple[bool, ...], summed: bool, rule, n_static: int):
+    """`local(*static, *arrays)` partitioned along the leading axis of its first array: the
+    arrays flagged in `batched` split like it, the others replicated; the result split like it
+    too, or (`summed`) the shards' results summed and replicated."""
+    @partial(custom_partitioning, static_argnums=tuple(range(n_static)))
+    def split(*args):
+        return local(*args)
+
+    def out(mesh, axes):
+        return NamedSharding(mesh, PartitionSpec() if summed else PartitionSpec(axes))
+
+    def infer(*args):
+        mesh, arg_shapes, _ = args[n_static:]
+        return out(mesh, _lead_axes(arg_shapes[0]))
+
+    def partition(*args):
+        static, (mesh, arg_shapes, _) = args[:n_static], args[n_static:]
+        axes = _lead_axes(arg_shapes[0])
+
+        def lower(*arrays):
+            y = local(*static, *arrays)
+            return jax.lax.psum(y, axes) if summed and axes is not None else y
+
+        arg_shardings = tuple(NamedSharding(mesh, PartitionSpec(axes) if b else PartitionSpec())
+                              for b in batched)
+        return mesh, lower, out(mesh, axes), arg_shardings
+
+    split.def_partition(partition=partition, infer_sharding_from_operands=infer,
+                        sharding_rule=rule)
+    return split
+
+
+def _summed_rule(text):
+    return lambda *args: (text, {"reduction_factors": ("n", "h", "w")})
+
+
+_conv_same_split = _batch_split(_conv_same, (True, False), False,
+                                "n h w c, a b c o -> n h w o", 1)
+_one_map_split = _batch_split(_one_map, (True, False), False, "n h w c, a b c -> n h w", 1)
+_weight_gradient_split = _batch_split(_weight_gradient, (True, True), True,
+                                      _summed_rule("n h w c, n h w o -> a b c o"), 2)
+_one_map_gradient_split = _batch_split(_one_map_gradient, (True, True), True,
+                                       _summed_rule("n h w c, n h w -> a b c"), 2)
+
+
+def _per_shard(split, local, x, other, *static, summed: bool = False):
+    """`local(*static, x, other)`, through `split` (its partitioned form) when JAX sees more
+    than one device; leading dims of x (and of other, for a gradient) folded into one."""
+    if jax.device_count() == 1:
+        return local(*static, x, other)
+    lead = x.shape[:-3]
+    x4 = x.reshape((-1,) + x.shape[-3:])
+    if summed:  # other is g: (..., H, W, C_out) or (..., H, W)
+        other = other.reshape((x4.shape[0],) + other.shape[len(lead):])
+    y = split(*static, x4, other)
+    return y if summed else y.reshape(lead + y.shape[1:])

@@ -36,7 +36,6 @@ from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
-from dtrack import conv, native
 from dtrack.checkpoints import CheckpointError, Checkpoints, CheckpointWarning  # noqa: F401
 from dtrack.tracing import CountingJit
 
@@ -192,12 +191,6 @@ class DataParallel:
         self.split = NamedSharding(self.mesh, PartitionSpec(DATA_AXIS))
         self.n_devices = len(devices)
         self.n_processes = len({d.process_index for d in devices})
-        if self.n_devices > 1 and conv._NATIVE[0] and native.available(quiet=True):
-            warnings.warn(
-                f"DataParallel over {self.n_devices} devices with dtrack's native kernels on: "
-                "XLA cannot split their custom calls, so each device gathers the whole batch "
-                "for them. Set DTRACK_NATIVE_CONV=0 for multi-device training.",
-                RuntimeWarning, stacklevel=2)
 
     def check_batch_size(self, batch_size: int) -> None:
         """ValueError unless `batch_size` splits evenly over the devices."""

@@ -25,7 +25,9 @@ experiments.moving_sensor on the 45 x 45 grid:
     the median of the per-step ratios (`paired_ratio`); skipped with a message without torch.
     Both run with glibc keeping freed memory (`experiments.keep_freed_memory`), as the CLIs
     do; a third worker times dtrack with glibc's default (column `keep_freed_memory_speedup`;
-    `*_page_faults` are the minor page faults of a step);
+    `*_page_faults` are the minor page faults of a step). These `dtrack_*` columns, and the
+    tables above, are dtrack on XLA's kernels (DTRACK_NATIVE_CONV=0); a fourth worker times
+    dtrack as installed, with its native kernels (`dtrack_native_*`, `native_*`);
   * table `flop_floor`: the convolution FLOPs of a training step (3 x the forward's) over the
     best rate of the network's own convolutions run alone on that core, as a fraction of the
     measured dtrack step;
@@ -357,7 +359,8 @@ def _jax_session(spec: dict, params, batch) -> tuple[dict, dict, object]:
             w = jax.random.normal(jax.random.key(1), ws)
             f = jax.jit(lambda x, w, d=d: conv.conv2d_reference(x, w, d))
             rates[name] = _best_rate(lambda: jax.block_until_ready(f(x, w)), conv_flops(xs, ws))
-            # the native kernel too, where the cells use it (the decoder keeps conv2d_one_map)
+            # the native kernel too, where the cells use it (the decoder's one-map kernel, far
+            # slower per FLOP than either, is no candidate for the peak)
             if (info["native"] and not name.startswith("decoder")
                     and native.supports(xs, ws, x.dtype)):
                 f = jax.jit(lambda x, w, d=d: native.conv_same(x, w, d))

@@ -198,29 +198,57 @@ def test_a_failed_build_is_reported_and_falls_back(monkeypatch, tmp_path):
     assert not list(tmp_path.glob("*.so"))
 
 
+_TWO_DEVICE_CHILD = r'''
+import json, re, numpy as np, jax
+from dtrack import filter as dt, native, train
+from dtrack.configs import with_features
+assert native.available() and len(jax.devices()) == 2
+cfg = with_features(dt.build("GRU3_VO", grid_shape=(12, 12)), 4, 3)
+params = dt.init_params(jax.random.key(0), cfg)
+rng = np.random.default_rng(0)
+shape = (4, 6, 12, 12)
+vis = (rng.random(shape) > 0.3).astype(np.float32)
+batch = {"visibility": vis, "occupancy": vis * (rng.random(shape) > 0.8),
+         "ego": (rng.normal(size=(4, 6, 3)) * 0.3).astype(np.float32),
+         "shown": np.array([1, 1, 1, 0, 0, 0], bool)}
+step = jax.jit(jax.value_and_grad(lambda p, b: dt.sequence_loss(cfg, p, b)[0]))
+one = jax.device_get(step(params, batch))
+mesh = train.DataParallel()
+split = mesh.place(batch, 4, 4)
+hlo = step.lower(params, split).compile().as_text()
+two = jax.device_get(step(params, split))
+calls = re.findall(r'= f32\[([\d,]*)\][^\n]*custom_call_target="(dtrack_\w+)"', hlo)
+print(json.dumps({"loss": [float(one[0]), float(two[0])],
+                  "grad": max(float(np.max(np.abs(a - b)) / (np.max(np.abs(a)) + 1e-30))
+                              for a, b in zip(jax.tree.leaves(one[1]), jax.tree.leaves(two[1]))),
+                  "calls": sorted(set(calls)), "all_gather": "all-gather" in hlo}))
+'''
+
+
 @needs_kernel
-def test_data_parallel_over_several_devices_warns_that_native_kernels_gather(tmp_path):
-    """Two CPU devices (a child process: the count is fixed when jax starts)."""
+def test_two_devices_run_the_kernels_on_their_own_share_of_the_batch():
+    """Under `train.DataParallel` on two CPU devices (a child: the count is fixed when jax
+    starts) each device runs the kernels on its half of the batch, with no gather, and the
+    weight gradients are summed across devices: the same loss and gradients as one device."""
+    import json
     import os
     import subprocess
     import sys
 
-    code = ("import warnings, jax\n"
-            "from dtrack import train\n"
-            "with warnings.catch_warnings(record=True) as w:\n"
-            "    warnings.simplefilter('always')\n"
-            "    train.DataParallel()\n"
-            "print(len(jax.devices()), [str(x.message) for x in w])\n")
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
-           "JAX_PLATFORMS": "cpu", "DTRACK_NATIVE_CONV": "1"}
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                         timeout=120)
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.startswith("2 ") and "native kernels on" in out.stdout
-    env["DTRACK_NATIVE_CONV"] = "0"
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                         timeout=120)
-    assert out.returncode == 0 and out.stdout.strip() == "2 []", out.stdout + out.stderr[-2000:]
+           "JAX_PLATFORMS": "cpu"}
+    out = subprocess.run([sys.executable, "-c", _TWO_DEVICE_CHILD], env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert abs(got["loss"][0] - got["loss"][1]) < 1e-5 * abs(got["loss"][0])
+    assert got["grad"] < 1e-4 and not got["all_gather"]
+    targets = {t for _, t in got["calls"]}
+    assert targets == {native.TARGET, native.GRADIENT_TARGET, native.ONE_MAP_TARGET,
+                       native.ONE_MAP_GRADIENT_TARGET}
+    for dims, target in got["calls"]:  # a grid-shaped call holds 2 of the 4 sequences
+        if target in (native.TARGET, native.ONE_MAP_TARGET):
+            assert dims.split(",")[:3] == ["2", "12", "12"], (dims, target)
 
 
 def test_the_environment_switch_takes_0_or_1_and_names_itself_otherwise():
