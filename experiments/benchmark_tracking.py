@@ -378,6 +378,7 @@ def _native_on() -> bool:
 
 
 _HLO_OP = re.compile(r"^\s*(?:ROOT\s+)?%?([^\s=]+)\s*=\s*\w+\[([\d,]*)\]\S*\s+([\w\-]+)\(")
+_NATIVE_TARGET = re.compile(r'custom_call_target="(dtrack_conv_\w+)"')
 _NO_WORK = {"while", "call", "conditional", "tuple", "get-tuple-element", "parameter",
                "constant", "bitcast"}
 BREAKDOWN = ("forward_conv", "input_grad_conv", "weight_grad_conv", "other")
@@ -391,14 +392,19 @@ def op_kinds(hlo_text: str, grid: tuple[int, int]) -> dict[str, str]:
     that do work (loops, calls and tuple plumbing are left out). A convolution, or a fusion
     XLA built around one, is told apart by the JAX operation it came from: under `transpose`
     it belongs to the backward pass, and there its output is a kernel (not a grid) when it is a
-    weight gradient."""
+    weight gradient. A native kernel's custom call (dtrack.native) counts the same way, by its
+    target and whether it sits under `transpose`."""
     kinds = {}
     for line in hlo_text.splitlines():
         m = _HLO_OP.match(line)
         if not m or m.group(3) in _NO_WORK:
             continue
         name, dims, op = m.group(1), [int(d) for d in m.group(2).split(",") if d], m.group(3)
-        if op in ("convolution", "fusion") and 'conv_general_dilated"' in line:
+        target = _NATIVE_TARGET.search(line) if op == "custom-call" else None
+        if target:  # a dtrack.native kernel, the decoder's one-map kernels included
+            kinds[name] = ("weight_grad_conv" if target.group(1).endswith("weight_gradient")
+                           else "input_grad_conv" if "transpose(" in line else "forward_conv")
+        elif op in ("convolution", "fusion") and 'conv_general_dilated"' in line:
             if "transpose(" not in line:
                 kinds[name] = "forward_conv"
             else:

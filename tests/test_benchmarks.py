@@ -64,6 +64,31 @@ def test_op_kinds_finds_each_convolution_of_a_training_step_once():
     assert counts["other"] > 0 and set(counts) == set(bt.BREAKDOWN)
 
 
+def test_op_kinds_counts_native_kernels_by_their_target():
+    """The same step on dtrack.native's kernels: the six cell convolutions and the decoder's
+    one-map kernel, each once forward, once for its input gradient and once for its weights."""
+    import collections
+    import warnings
+
+    import jax
+    import numpy as np
+
+    from dtrack import conv, native
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        if not native.available():
+            pytest.skip("native kernels unavailable here")
+    cfg = with_features(dt.build("GRU3_VO", grid_shape=(10, 12)), 4, 3)
+    params = dt.init_params(jax.random.key(0), cfg)
+    batch = jax.tree.map(np.asarray, bt.synthetic_batch(cfg, 2, 4))
+    step = jax.jit(jax.grad(lambda p, b: dt.sequence_loss(cfg, p, b)[0]))
+    with conv.native_kernels():
+        hlo = step.lower(params, batch).compile().as_text()
+    counts = collections.Counter(bt.op_kinds(hlo, cfg.grid_shape).values())
+    assert counts["forward_conv"] == counts["input_grad_conv"] == counts["weight_grad_conv"] == 7
+
+
 def test_paired_ratio_cancels_a_drifting_core_speed():
     """The core runs at two speeds (step times 1x and 1.5x) and switches between repeats;
     torch takes 1.3x dtrack's time at either. Once, it switches between dtrack's step and
