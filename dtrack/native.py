@@ -31,6 +31,7 @@ import warnings
 from functools import partial
 
 import jax
+import jax.custom_batching
 import jax.numpy as jnp
 import numpy as np
 from jax.experimental.custom_partitioning import custom_partitioning
@@ -290,5 +291,17 @@ def _per_shard(split, local, x, other, *static, summed: bool = False):
     x4 = x.reshape((-1,) + x.shape[-3:])
     if summed:  # other is g: (..., H, W, C_out) or (..., H, W)
         other = other.reshape((x4.shape[0],) + other.shape[len(lead):])
-    y = split(*static, x4, other)
+
+    # custom_partitioning has no batching rule: under vmap, the plain call (looped by its
+    # vmap_method) instead.
+    @jax.custom_batching.custom_vmap
+    def call(a, b):
+        return split(*static, a, b)
+
+    @call.def_vmap
+    def _(axis_size, in_batched, a, b):
+        axes = tuple(0 if batched else None for batched in in_batched)
+        return jax.vmap(lambda a, b: local(*static, a, b), in_axes=axes)(a, b), True
+
+    y = call(x4, other)
     return y if summed else y.reshape(lead + y.shape[1:])

@@ -218,7 +218,11 @@ split = mesh.place(batch, 4, 4)
 hlo = step.lower(params, split).compile().as_text()
 two = jax.device_get(step(params, split))
 calls = re.findall(r'= f32\[([\d,]*)\][^\n]*custom_call_target="(dtrack_\w+)"', hlo)
-print(json.dumps({"loss": [float(one[0]), float(two[0])],
+from dtrack import conv  # vmapped (an ensemble's members): the plain, looped call
+xs, ws = jax.random.normal(jax.random.key(0), (3, 2, 8, 8, 4)), jax.random.normal(jax.random.key(1), (3, 3, 3, 4, 4))
+vm = jax.jit(jax.vmap(lambda x, w: conv.conv2d(x, w)))(xs, ws)
+vmap_err = float(np.max(np.abs(vm - jax.vmap(conv.conv2d_reference)(xs, ws))))
+print(json.dumps({"loss": [float(one[0]), float(two[0])], "vmap_err": vmap_err,
                   "grad": max(float(np.max(np.abs(a - b)) / (np.max(np.abs(a)) + 1e-30))
                               for a, b in zip(jax.tree.leaves(one[1]), jax.tree.leaves(two[1]))),
                   "calls": sorted(set(calls)), "all_gather": "all-gather" in hlo}))
@@ -229,7 +233,8 @@ print(json.dumps({"loss": [float(one[0]), float(two[0])],
 def test_two_devices_run_the_kernels_on_their_own_share_of_the_batch():
     """Under `train.DataParallel` on two CPU devices (a child: the count is fixed when jax
     starts) each device runs the kernels on its half of the batch, with no gather, and the
-    weight gradients are summed across devices: the same loss and gradients as one device."""
+    weight gradients are summed across devices: the same loss and gradients as one device.
+    Under vmap (no batching rule for the partitioned call) the plain call serves."""
     import json
     import os
     import subprocess
@@ -242,7 +247,7 @@ def test_two_devices_run_the_kernels_on_their_own_share_of_the_batch():
     assert out.returncode == 0, out.stderr[-3000:]
     got = json.loads(out.stdout.strip().splitlines()[-1])
     assert abs(got["loss"][0] - got["loss"][1]) < 1e-5 * abs(got["loss"][0])
-    assert got["grad"] < 1e-4 and not got["all_gather"]
+    assert got["grad"] < 1e-4 and not got["all_gather"] and got["vmap_err"] < 1e-4
     targets = {t for _, t in got["calls"]}
     assert targets == {native.TARGET, native.GRADIENT_TARGET, native.ONE_MAP_TARGET,
                        native.ONE_MAP_GRADIENT_TARGET}
