@@ -16,9 +16,12 @@ NHWC/HWIO layout:
   batch, the batch plays the role of the input features, the cotangent is the (H x W) kernel and
   the window stride equals the dilation, so each output position is one kernel tap.
 
-`conv2d_one_map` is the decoder's convolution to a single map, which the convolution kernels run
-at a tenth of their usual rate: it is a 1x1 convolution to one channel per tap followed by a
-shifted sum of the taps, and its gradients are the same two steps in reverse.
+`conv2d_one_map` is the decoder's convolution to a single map, which XLA's convolution kernels
+run at a tenth of their usual rate: on them it is a 1x1 convolution to one channel per tap
+followed by a shifted sum of the taps, and its gradients are the same two steps in reverse.
+
+On CPU the convolutions go to `dtrack.native`'s kernels where they take the shape and build
+(`native_kernels`, `DTRACK_NATIVE_CONV`), and the custom VJPs stay the same.
 
 All are exact (the same sums, reordered), so they agree with `conv2d_reference` to float
 rounding; `tests/test_conv.py` checks values and gradients against it.
@@ -300,9 +303,9 @@ _one_map.defvjp(_one_map_fwd, _one_map_bwd)
 
 def conv2d_one_map(x: jax.Array, w: jax.Array, dilation: int = 1) -> jax.Array:
     """`conv2d(x, w, dilation)[..., 0]` for a kernel with one output map, `w` `(k, k, C_in, 1)`
-    (the occupancy decoder): `(..., H, W, C_in)` -> `(..., H, W)`. Computed as the 1x1
-    convolution to one map per tap, then the sum of the taps' maps each shifted by its offset;
-    custom VJP, scan-friendly."""
+    (the occupancy decoder): `(..., H, W, C_in)` -> `(..., H, W)`. On dtrack.native's one-map
+    kernel where it applies; else the 1x1 convolution to one map per tap, then the sum of the
+    taps' maps each shifted by its offset. Custom VJP, scan-friendly."""
     _check(x, w)
     if w.shape[3] != 1:
         raise ValueError(f"conv2d_one_map: w must have one output map, got shape {w.shape}")

@@ -101,7 +101,7 @@ def available(quiet: bool = False) -> bool:
     cannot, the reason is warned once; with `quiet`, only a failed build is (no Linux x86-64,
     AVX-512 or compiler is the expected case of other machines, where XLA's kernels serve)."""
     if "ok" not in _STATE:
-        _STATE["ok"], _STATE["reason"], _STATE["warned"] = False, None, False
+        _STATE.update(ok=False, reason=None, failed=False, warned=False)
         flags, cxx = _cpu_flags(), _compiler()
         if platform.system() != "Linux" or platform.machine() != "x86_64":
             _STATE["reason"] = (f"needs Linux on x86_64, not {platform.system()} on "
@@ -124,7 +124,7 @@ def available(quiet: bool = False) -> bool:
             except Exception as e:  # a failed build must not stop training on XLA's kernel
                 _STATE["reason"], _STATE["failed"] = f"building it failed: {e}", True
     reason = _STATE["reason"]
-    if reason and not _STATE["warned"] and (not quiet or _STATE.get("failed")):
+    if reason and not _STATE["warned"] and (not quiet or _STATE["failed"]):
         _STATE["warned"] = True
         warnings.warn(f"dtrack.native: the native convolution is off ({reason}); "
                       "dtrack.conv uses XLA's", RuntimeWarning, stacklevel=2)

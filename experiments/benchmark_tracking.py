@@ -548,7 +548,7 @@ def _row_vs_pytorch(cfg: Config, row: str, core: int, with_torch: bool,
         # torch.compile, then the forward passes in the same order.
         train = {"dtrack_glibc_default": ("jax_glibc", "train"), "dtrack": ("jax", "train")}
         forward = {"dtrack_forward": ("jax", "forward")}
-        if with_native:  # dtrack with dtrack.native's kernels, between the default and torch
+        if with_native:  # dtrack with dtrack.native's kernels, between XLA's and torch
             workers["jax_native"] = _Worker({**spec, "framework": "jax"}, core,
                                             {**_ONE_THREAD["jax"], "DTRACK_NATIVE_CONV": "1"},
                                             log)

@@ -133,6 +133,8 @@ def test_results_do_not_depend_on_the_thread_count(tmp_path):
             "       native.conv_one_map(x, v, 1), native.one_map_weight_gradient(x, g[..., 0], 7, 1)]\n"
             "np.savez(sys.argv[1], *[np.asarray(o) for o in out])\n")
     cores = sorted(os.sched_getaffinity(0))
+    if len(cores) < 2:
+        pytest.skip("needs two cores to compare one thread with several")
     runs = {"one": [cores[0]], "all": cores}
     for name, mask in runs.items():
         pin = f"import os; os.sched_setaffinity(0, {mask})\n"

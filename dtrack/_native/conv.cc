@@ -65,6 +65,39 @@ void PadRows(const float* x, int64_t H, int64_t W, int64_t C, int64_t Cp, int64_
                   C * sizeof(float));
 }
 
+// The forward kernels' split: chunks of kRows output rows of one image, each padding (into a
+// per-thread buffer) the input rows it reads; `rows(n, i0, i1, padded rows i0 .. i1 + 2p - 1)`.
+template <typename Rows>
+void ForEachRowChunk(ffi::ThreadPool& pool, const float* x, int64_t N, int64_t H, int64_t W,
+                     int64_t C, int64_t Cp, int64_t p, double flops, const Rows& rows) {
+  constexpr int64_t kRows = 8;
+  const int64_t blocks = (H + kRows - 1) / kRows;
+  ParallelFor(pool, N * blocks, flops, [&](int64_t c) {
+    const int64_t n = c / blocks, i0 = c % blocks * kRows, i1 = std::min(H, i0 + kRows);
+    thread_local std::vector<float> xp;
+    PadRows(x + n * H * W * C, H, W, C, Cp, p, i0, i1 + 2 * p, xp);
+    rows(n, i0, i1, xp.data());
+  });
+}
+
+// The weight gradients' split: `units` (taps, or rows of taps) in one contiguous range per
+// thread, each thread padding every image itself (so that the image it sweeps stays in its
+// cache) and calling `sweep(n, padded image n, u0, u1)` for the images in order, so that each
+// unit's sum runs over the images in the same order whatever the thread count.
+template <typename Sweep>
+void ForEachImageOverUnits(ffi::ThreadPool& pool, const float* x, int64_t N, int64_t H,
+                           int64_t W, int64_t C, int64_t Cp, int64_t p, int64_t units,
+                           double flops, const Sweep& sweep) {
+  const int64_t ranges = std::min<int64_t>(units, std::max<int64_t>(1, pool.num_threads()));
+  ParallelFor(pool, ranges, flops, [&](int64_t r) {
+    thread_local std::vector<float> xp;
+    for (int64_t n = 0; n < N; ++n) {
+      PadRows(x + n * H * W * C, H, W, C, Cp, p, 0, H + 2 * p, xp);
+      sweep(n, xp.data(), r * units / ranges, (r + 1) * units / ranges);
+    }
+  });
+}
+
 // Up to 16 output maps: weights padded to 16 per (tap, input map). `offsets[t]` is tap t's
 // offset in the padded image. (The loops are written so that GCC keeps `acc` in registers:
 // with the taps as two nested loops it spilled the accumulators on every iteration.)
@@ -143,16 +176,11 @@ void Convolve(ffi::ThreadPool& pool, const float* x, const float* w, float* y, i
   std::vector<int64_t> offsets(k * k);
   for (int64_t a = 0; a < k; ++a)
     for (int64_t b = 0; b < k; ++b) offsets[a * k + b] = (a * d * Wp + b * d) * Cp;
-  // Chunks of kRows output rows of one image, each padding the input rows it reads.
-  constexpr int64_t kRows = 8;
-  const int64_t blocks = (H + kRows - 1) / kRows;
-  ParallelFor(pool, N * blocks, 2.0 * N * H * W * Ci * Co * k * k, [&](int64_t c) {
-    const int64_t n = c / blocks, i0 = c % blocks * kRows, i1 = std::min(H, i0 + kRows);
-    thread_local std::vector<float> xp;
-    PadRows(x + n * H * W * Ci, H, W, Ci, Cp, p, i0, i1 + 2 * p, xp);
+  ForEachRowChunk(pool, x, N, H, W, Ci, Cp, p, 2.0 * N * H * W * Ci * Co * k * k,
+                  [&](int64_t n, int64_t i0, int64_t i1, const float* xp) {
     for (int64_t i = i0; i < i1; ++i) {
       float* yr = y + (n * H + i) * W * Co;
-      const float* xr = xp.data() + (i - i0) * Wp * Cp;
+      const float* xr = xp + (i - i0) * Wp * Cp;
       int64_t j = 0;
       for (; j + XB <= W; j += XB) {
         if (kPairs)
@@ -238,24 +266,18 @@ void WGradBlock(const float* xp, int64_t Wp, int64_t Ci, int64_t ci0, const floa
 }
 
 // Zero `dw`, then for every image (in order) and tap call `sweep(image padded to Cp maps,
-// g of the image, offset of the tap in the padded image, dw of the tap)`. The taps are split
-// into one contiguous range per thread, each thread padding every image itself (so that the
-// image it sweeps stays in its cache); each tap's sum runs over the images in order.
+// g of the image, offset of the tap in the padded image, dw of the tap)`, the taps split over
+// the threads (ForEachImageOverUnits).
 template <typename Sweep>
 void ForEachImageAndTap(ffi::ThreadPool& pool, const float* x, const float* g, float* dw,
                         int64_t N, int64_t H, int64_t W, int64_t Ci, int64_t Cp, int64_t Co,
                         int64_t k, int64_t d, const Sweep& sweep) {
   const int64_t p = d * (k / 2), Wp = W + 2 * p, taps = k * k;
   std::fill(dw, dw + taps * Ci * Co, 0.f);
-  const int64_t ranges = std::min<int64_t>(taps, std::max<int64_t>(1, pool.num_threads()));
-  ParallelFor(pool, ranges, 2.0 * N * H * W * Ci * Co * taps, [&](int64_t r) {
-    thread_local std::vector<float> xp;
-    for (int64_t n = 0; n < N; ++n) {
-      PadRows(x + n * H * W * Ci, H, W, Ci, Cp, p, 0, H + 2 * p, xp);
-      for (int64_t t = r * taps / ranges; t < (r + 1) * taps / ranges; ++t)
-        sweep(xp.data(), g + n * H * W * Co, (t / k * d * Wp + t % k * d) * Cp,
-              dw + t * Ci * Co);
-    }
+  ForEachImageOverUnits(pool, x, N, H, W, Ci, Cp, p, taps, 2.0 * N * H * W * Ci * Co * taps,
+                        [&](int64_t n, const float* xp, int64_t t0, int64_t t1) {
+    for (int64_t t = t0; t < t1; ++t)
+      sweep(xp, g + n * H * W * Co, (t / k * d * Wp + t % k * d) * Cp, dw + t * Ci * Co);
   });
 }
 
@@ -422,14 +444,10 @@ void OneMap(ffi::ThreadPool& pool, const float* x, const float* w, float* y, int
   for (int64_t t = 0; t < taps; ++t) offsets[t] = (t / k) * d * row + (t % k) * d * C;
   __mmask16 heads = 0;  // the first lane of every run of C
   for (int l = 0; l < 16; l += C) heads |= static_cast<__mmask16>(1u << l);
-  constexpr int64_t kRows = 8;
-  const int64_t blocks = (H + kRows - 1) / kRows;
-  ParallelFor(pool, N * blocks, 2.0 * N * H * W * C * taps, [&](int64_t chunk) {
-    const int64_t n = chunk / blocks, i0 = chunk % blocks * kRows, i1 = std::min(H, i0 + kRows);
-    thread_local std::vector<float> xp;
-    PadRows(x + n * H * W * C, H, W, C, C, p, i0, i1 + 2 * p, xp);
+  ForEachRowChunk(pool, x, N, H, W, C, C, p, 2.0 * N * H * W * C * taps,
+                  [&](int64_t n, int64_t i0, int64_t i1, const float* xp) {
     for (int64_t i = i0; i < i1; ++i) {
-      const float* xr = xp.data() + (i - i0) * row;
+      const float* xr = xp + (i - i0) * row;
       float* yr = y + (n * H + i) * W;
       int64_t q = 0;
       for (; len - q >= 16 * kOneMapVectors; q += 16 * kOneMapVectors)
@@ -473,34 +491,29 @@ void OneMapGradientRows(const float* __restrict xp, const float* __restrict ge, 
   for (int b = 0; b < K; ++b) _mm512_storeu_ps(lanes + 16 * b, acc[b]);
 }
 
+using OneMapRows = void (*)(const float*, const float*, int64_t, int64_t, int64_t, int64_t,
+                           int64_t, float*);
+constexpr OneMapRows kOneMapRows[] = {OneMapGradientRows<1>, OneMapGradientRows<3>,
+                                      OneMapGradientRows<5>, OneMapGradientRows<7>,
+                                      OneMapGradientRows<9>, OneMapGradientRows<11>};  // by k / 2
+
 void OneMapWeightGradient(ffi::ThreadPool& pool, const float* x, const float* g, float* dw,
                           int64_t N, int64_t H, int64_t W, int64_t C, int64_t k, int64_t d) {
   const int64_t p = d * (k / 2), Wp = W + 2 * p, row = Wp * C, len = W * C;
+  const OneMapRows sweep_rows = kOneMapRows[k / 2];  // k odd and at most 11 (OneMapGradient)
   std::fill(dw, dw + k * k * C, 0.f);
-  const int64_t ranges = std::min<int64_t>(k, std::max<int64_t>(1, pool.num_threads()));
-  ParallelFor(pool, ranges, 2.0 * N * H * W * C * k * k, [&](int64_t r) {
-    thread_local std::vector<float> xp, ge, lanes;
+  ForEachImageOverUnits(pool, x, N, H, W, C, C, p, k, 2.0 * N * H * W * C * k * k,
+                        [&](int64_t n, const float* xp, int64_t a0, int64_t a1) {
+    thread_local std::vector<float> ge, lanes;
     ge.resize(H * len);
     lanes.resize(16 * k);
-    for (int64_t n = 0; n < N; ++n) {
-      PadRows(x + n * H * W * C, H, W, C, C, p, 0, H + 2 * p, xp);
-      const float* gn = g + n * H * W;
-      for (int64_t q = 0; q < H * W; ++q)
-        std::fill(ge.begin() + q * C, ge.begin() + (q + 1) * C, gn[q]);
-      for (int64_t a = r * k / ranges; a < (r + 1) * k / ranges; ++a) {
-        const int64_t drow = a * d * row;
-        switch (k) {
-          case 1: OneMapGradientRows<1>(xp.data(), ge.data(), row, len, H, d * C, drow, lanes.data()); break;
-          case 3: OneMapGradientRows<3>(xp.data(), ge.data(), row, len, H, d * C, drow, lanes.data()); break;
-          case 5: OneMapGradientRows<5>(xp.data(), ge.data(), row, len, H, d * C, drow, lanes.data()); break;
-          case 7: OneMapGradientRows<7>(xp.data(), ge.data(), row, len, H, d * C, drow, lanes.data()); break;
-          case 9: OneMapGradientRows<9>(xp.data(), ge.data(), row, len, H, d * C, drow, lanes.data()); break;
-          case 11: OneMapGradientRows<11>(xp.data(), ge.data(), row, len, H, d * C, drow, lanes.data()); break;
-          default: return;  // rejected by OneMapGradient
-        }
-        for (int64_t b = 0; b < k; ++b)
-          for (int l = 0; l < 16; ++l) dw[(a * k + b) * C + l % C] += lanes[16 * b + l];
-      }
+    const float* gn = g + n * H * W;
+    for (int64_t q = 0; q < H * W; ++q)
+      std::fill(ge.begin() + q * C, ge.begin() + (q + 1) * C, gn[q]);
+    for (int64_t a = a0; a < a1; ++a) {
+      sweep_rows(xp, ge.data(), row, len, H, d * C, a * d * row, lanes.data());
+      for (int64_t b = 0; b < k; ++b)
+        for (int l = 0; l < 16; ++l) dw[(a * k + b) * C + l % C] += lanes[16 * b + l];
     }
   });
 }
