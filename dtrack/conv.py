@@ -79,9 +79,15 @@ def _use_native(shape_ok: bool) -> bool:
             and native.available(quiet=not _NATIVE[1]))
 
 
-def _forward(x: jax.Array, w: jax.Array, dilation: int) -> jax.Array:
-    if _use_native(native.supports(x.shape, w.shape, x.dtype)):
-        return native.conv_same(x, w, dilation)
+def _forward(x, w: jax.Array, dilation: int) -> jax.Array:
+    """The convolution of `x`, an array or a tuple of arrays read as their concatenation along
+    the maps (which the native kernels never write out)."""
+    parts = tuple(x) if isinstance(x, tuple) else (x,)
+    shape = parts[0].shape[:-1] + (sum(p.shape[-1] for p in parts),)
+    if _use_native(native.supports(shape, w.shape, parts[0].dtype)
+                   and all(p.dtype == parts[0].dtype for p in parts)):
+        return native.conv_same(parts, w, dilation)
+    x = parts[0] if len(parts) == 1 else jnp.concatenate(parts, -1)
     pad = _padding(w.shape[0], dilation)
     return lax.conv_general_dilated(x, w, (1, 1), (pad, pad), rhs_dilation=(dilation, dilation),
                                     dimension_numbers=_DN)
@@ -101,13 +107,18 @@ def _input_grad(g: jax.Array, w: jax.Array, dilation: int) -> jax.Array:
 _EIGEN_FEATURES = 16
 
 
-def weight_gradient(x: jax.Array, g: jax.Array, k: int, dilation: int,
+def weight_gradient(x, g: jax.Array, k: int, dilation: int,
                     max_features: int = _EIGEN_FEATURES) -> jax.Array:
     """dw[a, b, i, o] = sum_{n,y,x} xpad[n, y + a*d, x + b*d, i] * g[n, y, x, o], `(k, k, C_in,
     C_out)`: 'VALID' convolutions in which the input channels play the batch, the batch the
-    input features and the cotangent the (H x W) kernel, so each output position is one tap."""
-    if _use_native(native.supports_gradient(x.shape, g.shape, x.dtype)):
-        return native.weight_gradient(x, g, k, dilation)
+    input features and the cotangent the (H x W) kernel, so each output position is one tap.
+    `x` may be a tuple of arrays, read as their concatenation along the maps."""
+    parts = tuple(x) if isinstance(x, tuple) else (x,)
+    shape = parts[0].shape[:-1] + (sum(p.shape[-1] for p in parts),)
+    if _use_native(native.supports_gradient(shape, g.shape, parts[0].dtype)
+                   and all(p.dtype == parts[0].dtype for p in parts)):
+        return native.weight_gradient(parts, g, k, dilation)
+    x = parts[0] if len(parts) == 1 else jnp.concatenate(parts, -1)
     pad = _padding(k, dilation)
     xp = jnp.pad(x, ((0, 0), pad, pad, (0, 0)))
     lhs = xp.transpose(3, 1, 2, 0)  # (C_in, H + 2p, W + 2p, N): channels as batch
@@ -123,7 +134,7 @@ def weight_gradient(x: jax.Array, g: jax.Array, k: int, dilation: int,
 
 @partial(jax.custom_vjp, nondiff_argnums=(0,))
 def _conv_parts(dilation: int, w: jax.Array, *parts: jax.Array) -> jax.Array:
-    return _forward(jnp.concatenate(parts, -1), w, dilation)
+    return _forward(parts, w, dilation)
 
 
 def _conv_parts_fwd(dilation, w, *parts):
@@ -133,12 +144,11 @@ def _conv_parts_fwd(dilation, w, *parts):
     # anyway, so they are stored once.
     tags = (jnp.zeros((int(w.perturbed), 0)),) + tuple(
         jnp.zeros((int(p.perturbed), p.value.shape[-1])) for p in parts)
-    return _forward(jnp.concatenate(values, -1), w.value, dilation), (values, w.value, tags)
+    return _forward(values, w.value, dilation), (values, w.value, tags)
 
 
 def _conv_parts_bwd(dilation, res, g):
     values, w, tags = res
-    x = jnp.concatenate(values, -1)
     if isinstance(g, SymbolicZero):
         g = jnp.zeros(g.shape, g.dtype)
     wanted = [t.shape[0] == 1 for t in tags[1:]]
@@ -149,11 +159,12 @@ def _conv_parts_bwd(dilation, res, g):
     if any(wanted):  # one convolution for the span of the differentiated parts
         lo = starts[wanted.index(True)]
         hi = starts[len(wanted) - wanted[::-1].index(True)]
-        dx = _input_grad(g, w[:, :, lo:hi], dilation).astype(x.dtype)
+        dx = _input_grad(g, w[:, :, lo:hi], dilation).astype(values[0].dtype)
         for i, want in enumerate(wanted):
             if want:
                 grads[i] = dx[..., starts[i] - lo:starts[i + 1] - lo]
-    dw = weight_gradient(x, g, w.shape[0], dilation).astype(w.dtype) if tags[0].shape[0] else None
+    dw = (weight_gradient(values, g, w.shape[0], dilation).astype(w.dtype) if tags[0].shape[0]
+          else None)
     return (dw, *grads)
 
 

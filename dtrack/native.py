@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import math
 import os
 import pathlib
 import platform
@@ -142,23 +143,46 @@ def supports(x_shape, w_shape, dtype) -> bool:
             and (ci <= MAX_FEATURES or (ci <= MAX_INPUT_FEATURES and ci % 8 != 0)))
 
 
-def conv_same(x: jax.Array, w: jax.Array, dilation: int) -> jax.Array:
+def _two_parts(x) -> tuple[jax.Array, jax.Array]:
+    """An array, or a tuple of arrays read as their concatenation along the last axis, as the
+    kernels' two inputs `(a, b)`: `b` has no maps where there is one array; a third and later
+    array are concatenated into `b`."""
+    parts = tuple(x) if isinstance(x, (tuple, list)) else (x,)
+    if len(parts) == 1:
+        return parts[0], jnp.zeros(parts[0].shape[:-1] + (0,), parts[0].dtype)
+    rest = parts[1] if len(parts) == 2 else jnp.concatenate(parts[1:], -1)
+    return parts[0], rest
+
+
+def _joined_shape(x) -> tuple[int, ...]:
+    parts = tuple(x) if isinstance(x, (tuple, list)) else (x,)
+    if any(q.shape[:-1] != parts[0].shape[:-1] or q.dtype != parts[0].dtype for q in parts):
+        raise ValueError(f"dtrack.native: the parts of x must share (..., H, W) and dtype, got "
+                         f"{[(q.shape, str(q.dtype)) for q in parts]}")
+    return parts[0].shape[:-1] + (sum(q.shape[-1] for q in parts),)
+
+
+def conv_same(x, w: jax.Array, dilation: int) -> jax.Array:
     """Stride-1 'same' convolution, `(..., H, W, C_in)` with `(k, k, C_in, C_out)` ->
-    `(..., H, W, C_out)`, zero padding; the same sums as `lax.conv_general_dilated`. Needs
-    `available()` and `supports(...)`; no derivative of its own (dtrack.conv's custom VJP
-    provides it)."""
-    if not supports(x.shape, w.shape, x.dtype):
+    `(..., H, W, C_out)`, zero padding; the same sums as `lax.conv_general_dilated`. `x` may be
+    a tuple of arrays, convolved as their concatenation along the maps without writing it out
+    (a cell's `(x, h)`). Needs `available()` and `supports(...)`; no derivative of its own
+    (dtrack.conv's custom VJP provides it)."""
+    shape = _joined_shape(x)
+    dtype = (x[0] if isinstance(x, (tuple, list)) else x).dtype
+    if not supports(shape, w.shape, dtype) or shape[-1] != w.shape[2]:
         raise ValueError(f"dtrack.native.conv_same: needs float32, at most {MAX_FEATURES} maps "
-                         f"out and a number of maps in that `supports` takes, got x {x.shape} "
-                         f"{x.dtype}, w {w.shape}")
-    return _per_shard(_conv_same_split, _conv_same, x, w.astype(jnp.float32), dilation)
+                         f"out and a number of maps in that `supports` takes, got x {shape} "
+                         f"{dtype}, w {w.shape}")
+    return _per_shard(_conv_same_split, _conv_same, (*_two_parts(x), w.astype(jnp.float32)),
+                      dilation)
 
 
-def _conv_same(dilation, x, w):
-    call = jax.ffi.ffi_call(TARGET, jax.ShapeDtypeStruct(x.shape[:-1] + (w.shape[3],),
+def _conv_same(dilation, a, b, w):
+    call = jax.ffi.ffi_call(TARGET, jax.ShapeDtypeStruct(a.shape[:-1] + (w.shape[3],),
                                                          jnp.float32),
                             vmap_method="sequential")
-    return call(x, w, dilation=np.int64(dilation))
+    return call(a, b, w, dilation=np.int64(dilation))
 
 
 def supports_gradient(x_shape, g_shape, dtype) -> bool:
@@ -167,22 +191,24 @@ def supports_gradient(x_shape, g_shape, dtype) -> bool:
     return jnp.dtype(dtype) == jnp.float32 and g_shape[-1] <= MAX_GRADIENT_FEATURES
 
 
-def weight_gradient(x: jax.Array, g: jax.Array, k: int, dilation: int) -> jax.Array:
+def weight_gradient(x, g: jax.Array, k: int, dilation: int) -> jax.Array:
     """`dw[a, b, i, o] = sum_{n,y,x} xpad[n, y + a d, x + b d, i] g[n, y, x, o]`, the kernel
-    gradient of `conv_same` (and of `dtrack.conv.conv2d`): x `(..., H, W, C_in)`, g
-    `(..., H, W, C_out)` -> `(k, k, C_in, C_out)`."""
-    if not supports_gradient(x.shape, g.shape, x.dtype) or x.shape[:-1] != g.shape[:-1]:
+    gradient of `conv_same` (and of `dtrack.conv.conv2d`): x `(..., H, W, C_in)` (or a tuple
+    of arrays, as in `conv_same`), g `(..., H, W, C_out)` -> `(k, k, C_in, C_out)`."""
+    shape = _joined_shape(x)
+    dtype = (x[0] if isinstance(x, (tuple, list)) else x).dtype
+    if not supports_gradient(shape, g.shape, dtype) or shape[:-1] != g.shape[:-1]:
         raise ValueError(f"dtrack.native.weight_gradient: needs float32, the same leading dims "
-                         f"and at most {MAX_GRADIENT_FEATURES} output maps, got x {x.shape} "
-                         f"{x.dtype}, g {g.shape}")
-    return _per_shard(_weight_gradient_split, _weight_gradient, x, g.astype(jnp.float32), k,
-                      dilation, summed=True)
+                         f"and at most {MAX_GRADIENT_FEATURES} output maps, got x {shape} "
+                         f"{dtype}, g {g.shape}")
+    return _per_shard(_weight_gradient_split, _weight_gradient,
+                      (*_two_parts(x), g.astype(jnp.float32)), k, dilation, summed=True)
 
 
-def _weight_gradient(k, dilation, x, g):
+def _weight_gradient(k, dilation, a, b, g):
     call = jax.ffi.ffi_call(GRADIENT_TARGET, jax.ShapeDtypeStruct(
-        (k, k, x.shape[-1], g.shape[-1]), jnp.float32), vmap_method="sequential")
-    return call(x, g, k=np.int64(k), dilation=np.int64(dilation))
+        (k, k, a.shape[-1] + b.shape[-1], g.shape[-1]), jnp.float32), vmap_method="sequential")
+    return call(a, b, g, k=np.int64(k), dilation=np.int64(dilation))
 
 
 def supports_one_map(x_shape, w_shape, dtype) -> bool:
@@ -200,7 +226,7 @@ def conv_one_map(x: jax.Array, w: jax.Array, dilation: int) -> jax.Array:
         raise ValueError(f"dtrack.native.conv_one_map: needs float32, w (k, k, C, 1) with C "
                          f"dividing 16 and k <= 11, x (..., H, W, C), got x {x.shape} "
                          f"{x.dtype}, w {w.shape}")
-    return _per_shard(_one_map_split, _one_map, x, w[..., 0].astype(jnp.float32), dilation)
+    return _per_shard(_one_map_split, _one_map, (x, w[..., 0].astype(jnp.float32)), dilation)
 
 
 def _one_map(dilation, x, w):
@@ -217,8 +243,8 @@ def one_map_weight_gradient(x: jax.Array, g: jax.Array, k: int, dilation: int) -
         raise ValueError(f"dtrack.native.one_map_weight_gradient: needs float32, C dividing "
                          f"16, k <= 11 and g of x's shape without its maps, got x {x.shape} "
                          f"{x.dtype}, g {g.shape}, k {k}")
-    return _per_shard(_one_map_gradient_split, _one_map_gradient, x, g.astype(jnp.float32), k,
-                      dilation, summed=True)[..., None]
+    return _per_shard(_one_map_gradient_split, _one_map_gradient, (x, g.astype(jnp.float32)),
+                      k, dilation, summed=True)[..., None]
 
 
 def _one_map_gradient(k, dilation, x, g):
@@ -273,35 +299,37 @@ def _summed_rule(text):
     return lambda *args: (text, {"reduction_factors": ("n", "h", "w")})
 
 
-_conv_same_split = _batch_split(_conv_same, (True, False), False,
-                                "n h w c, a b c o -> n h w o", 1)
+_conv_same_split = _batch_split(_conv_same, (True, True, False), False,
+                                "n h w c, n h w d, a b e o -> n h w o", 1)
 _one_map_split = _batch_split(_one_map, (True, False), False, "n h w c, a b c -> n h w", 1)
-_weight_gradient_split = _batch_split(_weight_gradient, (True, True), True,
-                                      _summed_rule("n h w c, n h w o -> a b c o"), 2)
+_weight_gradient_split = _batch_split(_weight_gradient, (True, True, True), True,
+                                      _summed_rule("n h w c, n h w d, n h w o -> a b e o"), 2)
 _one_map_gradient_split = _batch_split(_one_map_gradient, (True, True), True,
                                        _summed_rule("n h w c, n h w -> a b c"), 2)
 
 
-def _per_shard(split, local, x, other, *static, summed: bool = False):
-    """`local(*static, x, other)`, through `split` (its partitioned form) when JAX sees more
-    than one device; leading dims of x (and of other, for a gradient) folded into one."""
+def _per_shard(split, local, arrays, *static, summed: bool = False):
+    """`local(*static, *arrays)`, through `split` (its partitioned form) when JAX sees more
+    than one device. The leading dims of the batched arrays (all but a forward's kernel) are
+    folded into one."""
     if jax.device_count() == 1:
-        return local(*static, x, other)
-    lead = x.shape[:-3]
-    x4 = x.reshape((-1,) + x.shape[-3:])
-    if summed:  # other is g: (..., H, W, C_out) or (..., H, W)
-        other = other.reshape((x4.shape[0],) + other.shape[len(lead):])
+        return local(*static, *arrays)
+    lead = arrays[0].shape[:-3]
+    n = math.prod(lead)
+    batched = (True,) * len(arrays) if summed else (True,) * (len(arrays) - 1) + (False,)
+    arrays = tuple(a.reshape((n,) + a.shape[len(lead):]) if b else a
+                   for a, b in zip(arrays, batched))
 
     # custom_partitioning has no batching rule: under vmap, the plain call (looped by its
     # vmap_method) instead.
     @jax.custom_batching.custom_vmap
-    def call(a, b):
-        return split(*static, a, b)
+    def call(*arrays):
+        return split(*static, *arrays)
 
     @call.def_vmap
-    def _(axis_size, in_batched, a, b):
+    def _(axis_size, in_batched, *arrays):
         axes = tuple(0 if batched else None for batched in in_batched)
-        return jax.vmap(lambda a, b: local(*static, a, b), in_axes=axes)(a, b), True
+        return jax.vmap(lambda *a: local(*static, *a), in_axes=axes)(*arrays), True
 
-    y = call(x4, other)
+    y = call(*arrays)
     return y if summed else y.reshape(lead + y.shape[1:])

@@ -52,6 +52,39 @@ def test_native_convolution_and_gradients_match_xla(shape, c_out, k, d):
 
 
 @needs_kernel
+@pytest.mark.parametrize("maps,c_out,k,d", [((3, 8), 8, 5, 1), ((8, 8), 16, 3, 2),
+                                            ((2, 16), 16, 3, 1), ((1, 4, 3), 5, 3, 1)])
+def test_a_cells_parts_are_convolved_without_writing_out_their_concatenation(maps, c_out, k, d):
+    """conv2d((x, h), w) on the kernels reads the parts where they are: the values and
+    gradients of the concatenation's convolution, and no concatenate in the compiled step
+    (XLA's kernels need one in the forward and one in the weight gradient)."""
+    keys = jax.random.split(jax.random.key(0), len(maps) + 1)
+    parts = tuple(jax.random.normal(key, (2, 13, 11, m)) for key, m in zip(keys, maps))
+    w = jax.random.normal(keys[-1], (k, k, sum(maps), c_out))
+
+    def loss(w, *parts):
+        return jnp.sum(jnp.sin(conv.conv2d(parts, w, d)))
+
+    grad = jax.grad(loss, argnums=tuple(range(1 + len(parts))))
+    want = jax.grad(lambda w, *p: jnp.sum(jnp.sin(conv.conv2d_reference(
+        jnp.concatenate(p, -1), w, d))), argnums=tuple(range(1 + len(parts))))(w, *parts)
+    with conv.native_kernels():
+        got = jax.jit(grad)(w, *parts)
+        hlo = jax.jit(grad).lower(w, *parts).compile().as_text()
+    with conv.native_kernels(False):  # a new function: jit caches the trace of `grad`
+        xla = jax.jit(lambda *a: grad(*a)).lower(w, *parts).compile().as_text()
+    for a, b in zip(got, want):
+        assert rel(a, b) < 1e-5
+    n_concat = lambda text: len(re.findall(r"= f32\[[\d,]*\]\S* concatenate\(", text))  # noqa: E731
+    # three parts: the kernels take two arrays, so the last two are joined once (and the
+    # weight gradient reuses it)
+    assert n_concat(hlo) == (0 if len(parts) == 2 else 1)
+    assert "concatenate" in xla
+    with pytest.raises(ValueError, match="must share"):
+        native.conv_same((parts[0], parts[1][:, :5]), w, d)
+
+
+@needs_kernel
 def test_native_weight_gradient_takes_up_to_32_output_maps_and_any_input_maps():
     x = jax.random.normal(jax.random.key(0), (2, 14, 15, 33))
     g = jax.random.normal(jax.random.key(1), (2, 14, 15, 27))

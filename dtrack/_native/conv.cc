@@ -6,7 +6,9 @@
 // dtrack/native.py and docs/performance.md). Output row by row in blocks of XB pixels, each
 // pixel's output maps in registers (one 16-lane vector), every tap and input map broadcast and
 // multiplied into all of them. For at most 8 output maps, lanes 2*co + p hold input map
-// 2c + p, so that the 16 lanes stay busy; the two halves are summed at the end.
+// 2c + p, so that the 16 lanes stay busy; the two halves are summed at the end. The forward
+// and weight-gradient kernels read their input as two arrays concatenated along the maps (a
+// cell's [x, h]), copied into the padded rows that the kernels read anyway.
 #include <immintrin.h>
 
 #include <algorithm>
@@ -53,29 +55,44 @@ void ParallelFor(ffi::ThreadPool& pool, int64_t n, double flops, const F& fn) {
   while (state->done.load(std::memory_order_acquire) < n) std::this_thread::yield();
 }
 
-// Rows r0 .. r1 - 1 of x (H, W, C) zero-padded by p on every side, with Cp >= C maps (extra
-// maps zero): rows r0 .. r1 - 1 of the (H + 2p, W + 2p, Cp) padded image, into xp.
-void PadRows(const float* x, int64_t H, int64_t W, int64_t C, int64_t Cp, int64_t p,
+// A convolution's input: two arrays of the same (N, H, W), with ca and cb maps, read as their
+// concatenation along the maps, so that the caller need not write it out (cb may be 0).
+struct Input {
+  const float* a;
+  int64_t ca;
+  const float* b;
+  int64_t cb;
+  int64_t maps() const { return ca + cb; }
+};
+
+// Rows r0 .. r1 - 1 of image n of x, (H, W, C) zero-padded by p on every side, with Cp >= C
+// maps (extra maps zero): rows r0 .. r1 - 1 of the (H + 2p, W + 2p, Cp) padded image, into xp.
+void PadRows(const Input& x, int64_t n, int64_t H, int64_t W, int64_t Cp, int64_t p,
              int64_t r0, int64_t r1, std::vector<float>& xp) {
   const int64_t Wp = W + 2 * p;
+  const float* xa = x.a + n * H * W * x.ca;
+  const float* xb = x.b + n * H * W * x.cb;
   xp.assign((r1 - r0) * Wp * Cp, 0.f);
   for (int64_t r = std::max(r0, p); r < std::min(r1, H + p); ++r)
-    for (int64_t j = 0; j < W; ++j)
-      std::memcpy(&xp[((r - r0) * Wp + j + p) * Cp], x + ((r - p) * W + j) * C,
-                  C * sizeof(float));
+    for (int64_t j = 0; j < W; ++j) {
+      float* o = &xp[((r - r0) * Wp + j + p) * Cp];
+      const int64_t q = (r - p) * W + j;
+      std::memcpy(o, xa + q * x.ca, x.ca * sizeof(float));
+      if (x.cb) std::memcpy(o + x.ca, xb + q * x.cb, x.cb * sizeof(float));
+    }
 }
 
 // The forward kernels' split: chunks of kRows output rows of one image, each padding (into a
 // per-thread buffer) the input rows it reads; `rows(n, i0, i1, padded rows i0 .. i1 + 2p - 1)`.
 template <typename Rows>
-void ForEachRowChunk(ffi::ThreadPool& pool, const float* x, int64_t N, int64_t H, int64_t W,
-                     int64_t C, int64_t Cp, int64_t p, double flops, const Rows& rows) {
+void ForEachRowChunk(ffi::ThreadPool& pool, const Input& x, int64_t N, int64_t H, int64_t W,
+                     int64_t Cp, int64_t p, double flops, const Rows& rows) {
   constexpr int64_t kRows = 8;
   const int64_t blocks = (H + kRows - 1) / kRows;
   ParallelFor(pool, N * blocks, flops, [&](int64_t c) {
     const int64_t n = c / blocks, i0 = c % blocks * kRows, i1 = std::min(H, i0 + kRows);
     thread_local std::vector<float> xp;
-    PadRows(x + n * H * W * C, H, W, C, Cp, p, i0, i1 + 2 * p, xp);
+    PadRows(x, n, H, W, Cp, p, i0, i1 + 2 * p, xp);
     rows(n, i0, i1, xp.data());
   });
 }
@@ -85,26 +102,28 @@ void ForEachRowChunk(ffi::ThreadPool& pool, const float* x, int64_t N, int64_t H
 // cache) and calling `sweep(n, padded image n, u0, u1)` for the images in order, so that each
 // unit's sum runs over the images in the same order whatever the thread count.
 template <typename Sweep>
-void ForEachImageOverUnits(ffi::ThreadPool& pool, const float* x, int64_t N, int64_t H,
-                           int64_t W, int64_t C, int64_t Cp, int64_t p, int64_t units,
+void ForEachImageOverUnits(ffi::ThreadPool& pool, const Input& x, int64_t N, int64_t H,
+                           int64_t W, int64_t Cp, int64_t p, int64_t units,
                            double flops, const Sweep& sweep) {
   const int64_t ranges = std::min<int64_t>(units, std::max<int64_t>(1, pool.num_threads()));
   ParallelFor(pool, ranges, flops, [&](int64_t r) {
     thread_local std::vector<float> xp;
     for (int64_t n = 0; n < N; ++n) {
-      PadRows(x + n * H * W * C, H, W, C, Cp, p, 0, H + 2 * p, xp);
+      PadRows(x, n, H, W, Cp, p, 0, H + 2 * p, xp);
       sweep(n, xp.data(), r * units / ranges, (r + 1) * units / ranges);
     }
   });
 }
 
-// Up to 16 output maps: weights padded to 16 per (tap, input map). `offsets[t]` is tap t's
+// Up to 16 output maps: weights padded to 16 per (tap, input map). kC is the number of input
+// maps where it is compiled in (ConvolveMaps), else 0 and Cin is. `offsets[t]` is tap t's
 // offset in the padded image. (The loops are written so that GCC keeps `acc` in registers:
 // with the taps as two nested loops it spilled the accumulators on every iteration.)
-template <int XB>
-inline void Block16(const float* __restrict xp, int64_t Ci, const float* __restrict w,
+template <int XB, int kC>
+inline void Block16(const float* __restrict xp, int64_t Cin, const float* __restrict w,
                     const int64_t* __restrict offsets, int64_t taps, float* __restrict out,
                     int64_t Co, __mmask16 mask) {
+  const int64_t Ci = kC ? kC : Cin;
   __m512 acc[XB];
 #pragma GCC unroll 16
   for (int j = 0; j < XB; ++j) acc[j] = _mm512_setzero_ps();
@@ -123,11 +142,11 @@ inline void Block16(const float* __restrict xp, int64_t Ci, const float* __restr
 }
 
 // Up to 8 output maps: lanes 2*co + p accumulate input map 2c + p (Ci even here).
-template <int XB>
-inline void Block8(const float* __restrict xp, int64_t Ci, const float* __restrict w,
+template <int XB, int kC>
+inline void Block8(const float* __restrict xp, int64_t Cin, const float* __restrict w,
                    const int64_t* __restrict offsets, int64_t taps, float* __restrict out,
                    int64_t Co) {
-  const int64_t pairs = Ci / 2;
+  const int64_t Ci = kC ? kC : Cin, pairs = Ci / 2;
   __m512 acc[XB];
 #pragma GCC unroll 16
   for (int j = 0; j < XB; ++j) acc[j] = _mm512_setzero_ps();
@@ -155,9 +174,10 @@ inline void Block8(const float* __restrict xp, int64_t Ci, const float* __restri
   }
 }
 
-template <bool kPairs>
-void Convolve(ffi::ThreadPool& pool, const float* x, const float* w, float* y, int64_t N,
-              int64_t H, int64_t W, int64_t Ci, int64_t Co, int64_t k, int64_t d) {
+template <bool kPairs, int kC>
+void Convolve(ffi::ThreadPool& pool, const Input& x, const float* w, float* y, int64_t N,
+              int64_t H, int64_t W, int64_t Co, int64_t k, int64_t d) {
+  const int64_t Ci = x.maps();
   constexpr int XB = kPairs ? 12 : 14;
   const int64_t Cp = kPairs ? (Ci + 1) / 2 * 2 : Ci;  // input maps as stored, padded
   // Weights rearranged once per call: (tap, ci, 16) or (tap, ci / 2, 2 * co + ci % 2).
@@ -176,7 +196,7 @@ void Convolve(ffi::ThreadPool& pool, const float* x, const float* w, float* y, i
   std::vector<int64_t> offsets(k * k);
   for (int64_t a = 0; a < k; ++a)
     for (int64_t b = 0; b < k; ++b) offsets[a * k + b] = (a * d * Wp + b * d) * Cp;
-  ForEachRowChunk(pool, x, N, H, W, Ci, Cp, p, 2.0 * N * H * W * Ci * Co * k * k,
+  ForEachRowChunk(pool, x, N, H, W, Cp, p, 2.0 * N * H * W * Ci * Co * k * k,
                   [&](int64_t n, int64_t i0, int64_t i1, const float* xp) {
     for (int64_t i = i0; i < i1; ++i) {
       float* yr = y + (n * H + i) * W * Co;
@@ -184,38 +204,65 @@ void Convolve(ffi::ThreadPool& pool, const float* x, const float* w, float* y, i
       int64_t j = 0;
       for (; j + XB <= W; j += XB) {
         if (kPairs)
-          Block8<XB>(xr + j * Cp, Cp, wr.data(), offsets.data(), k * k, yr + j * Co, Co);
+          Block8<XB, kC>(xr + j * Cp, Cp, wr.data(), offsets.data(), k * k, yr + j * Co, Co);
         else
-          Block16<XB>(xr + j * Cp, Cp, wr.data(), offsets.data(), k * k, yr + j * Co, Co, mask);
+          Block16<XB, kC>(xr + j * Cp, Cp, wr.data(), offsets.data(), k * k, yr + j * Co, Co, mask);
       }
       for (; j < W; ++j) {
         if (kPairs)
-          Block8<1>(xr + j * Cp, Cp, wr.data(), offsets.data(), k * k, yr + j * Co, Co);
+          Block8<1, kC>(xr + j * Cp, Cp, wr.data(), offsets.data(), k * k, yr + j * Co, Co);
         else
-          Block16<1>(xr + j * Cp, Cp, wr.data(), offsets.data(), k * k, yr + j * Co, Co, mask);
+          Block16<1, kC>(xr + j * Cp, Cp, wr.data(), offsets.data(), k * k, yr + j * Co, Co, mask);
       }
     }
   });
 }
 
-ffi::Error ConvSame(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w,
+// Convolve with the input map counts of the tracker cells compiled in, so that the pixels of a
+// block sit at constant offsets from one pointer (with the count a variable, GCC runs out of
+// registers for their addresses, and the forward runs 12-27% slower).
+template <bool kPairs>
+void ConvolveMaps(ffi::ThreadPool& pool, const Input& x, const float* w, float* y, int64_t N,
+                  int64_t H, int64_t W, int64_t Co, int64_t k, int64_t d) {
+  switch (kPairs ? (x.maps() + 1) / 2 * 2 : x.maps()) {  // the maps as Convolve stores them
+    case 8: return Convolve<kPairs, 8>(pool, x, w, y, N, H, W, Co, k, d);
+    case 10: return Convolve<kPairs, 10>(pool, x, w, y, N, H, W, Co, k, d);
+    case 16: return Convolve<kPairs, 16>(pool, x, w, y, N, H, W, Co, k, d);
+    case 18: return Convolve<kPairs, 18>(pool, x, w, y, N, H, W, Co, k, d);
+    default: return Convolve<kPairs, 0>(pool, x, w, y, N, H, W, Co, k, d);
+  }
+}
+
+// Whether xa and xb share their leading dims (..., H, W); then N is their product before H.
+bool SameLeading(ffi::Span<const int64_t> xa, ffi::Span<const int64_t> xb, int64_t& N) {
+  if (xa.size() < 3 || xb.size() != xa.size()) return false;
+  N = 1;
+  for (size_t i = 0; i + 1 < xa.size(); ++i) {
+    if (xa[i] != xb[i]) return false;
+    if (i + 3 < xa.size()) N *= xa[i];
+  }
+  return true;
+}
+
+// y = conv([xa, xb], w): the input is the concatenation of xa and xb along the maps.
+ffi::Error ConvSame(ffi::Buffer<ffi::F32> xa, ffi::Buffer<ffi::F32> xb, ffi::Buffer<ffi::F32> w,
                     ffi::ResultBuffer<ffi::F32> y, int64_t dilation, ffi::ThreadPool pool) {
-  const auto xd = x.dimensions();
+  const auto ad = xa.dimensions();
   const auto wd = w.dimensions();
-  if (xd.size() < 3 || wd.size() != 4 || wd[0] != wd[1] || wd[0] % 2 == 0 ||
-      wd[2] != xd[xd.size() - 1] || wd[3] < 1 || wd[3] > 16 || wd[2] > 64 || dilation < 1)
-    return ffi::Error::InvalidArgument(
-        "dtrack conv: x (..., H, W, C_in) and w (k, k, C_in, C_out), k odd, C_in and C_out "
-        "at most 16, dilation >= 1");
   int64_t N = 1;
-  for (size_t i = 0; i + 3 < xd.size(); ++i) N *= xd[i];
-  const int64_t H = xd[xd.size() - 3], W = xd[xd.size() - 2], Ci = wd[2], Co = wd[3];
+  const size_t r = ad.size();
+  if (!SameLeading(ad, xb.dimensions(), N) || wd.size() != 4 || wd[0] != wd[1] ||
+      wd[0] % 2 == 0 || wd[2] != ad[r - 1] + xb.dimensions()[r - 1] || wd[3] < 1 ||
+      wd[3] > 16 || wd[2] > 64 || dilation < 1)
+    return ffi::Error::InvalidArgument(
+        "dtrack conv: xa (..., H, W, C_a), xb (..., H, W, C_b) and w (k, k, C_a + C_b, C_out), "
+        "k odd, C_a + C_b at most 64 and C_out at most 16, dilation >= 1");
+  const Input x{xa.typed_data(), ad[r - 1], xb.typed_data(), xb.dimensions()[r - 1]};
+  const int64_t H = ad[r - 3], W = ad[r - 2], Co = wd[3];
   if (Co <= 8)
-    Convolve<true>(pool, x.typed_data(), w.typed_data(), y->typed_data(), N, H, W, Ci, Co, wd[0],
-                   dilation);
+    ConvolveMaps<true>(pool, x, w.typed_data(), y->typed_data(), N, H, W, Co, wd[0], dilation);
   else
-    Convolve<false>(pool, x.typed_data(), w.typed_data(), y->typed_data(), N, H, W, Ci, Co, wd[0],
-                    dilation);
+    ConvolveMaps<false>(pool, x, w.typed_data(), y->typed_data(), N, H, W, Co, wd[0], dilation);
   return ffi::Error::Success();
 }
 
@@ -269,12 +316,13 @@ void WGradBlock(const float* xp, int64_t Wp, int64_t Ci, int64_t ci0, const floa
 // g of the image, offset of the tap in the padded image, dw of the tap)`, the taps split over
 // the threads (ForEachImageOverUnits).
 template <typename Sweep>
-void ForEachImageAndTap(ffi::ThreadPool& pool, const float* x, const float* g, float* dw,
-                        int64_t N, int64_t H, int64_t W, int64_t Ci, int64_t Cp, int64_t Co,
-                        int64_t k, int64_t d, const Sweep& sweep) {
+void ForEachImageAndTap(ffi::ThreadPool& pool, const Input& x, const float* g, float* dw,
+                        int64_t N, int64_t H, int64_t W, int64_t Cp, int64_t Co, int64_t k,
+                        int64_t d, const Sweep& sweep) {
+  const int64_t Ci = x.maps();
   const int64_t p = d * (k / 2), Wp = W + 2 * p, taps = k * k;
   std::fill(dw, dw + taps * Ci * Co, 0.f);
-  ForEachImageOverUnits(pool, x, N, H, W, Ci, Cp, p, taps, 2.0 * N * H * W * Ci * Co * taps,
+  ForEachImageOverUnits(pool, x, N, H, W, Cp, p, taps, 2.0 * N * H * W * Ci * Co * taps,
                         [&](int64_t n, const float* xp, int64_t t0, int64_t t1) {
     for (int64_t t = t0; t < t1; ++t)
       sweep(xp, g + n * H * W * Co, (t / k * d * Wp + t % k * d) * Cp, dw + t * Ci * Co);
@@ -282,11 +330,12 @@ void ForEachImageAndTap(ffi::ThreadPool& pool, const float* x, const float* g, f
 }
 
 template <int NV, int CB>
-void WGrad(ffi::ThreadPool& pool, const float* x, const float* g, float* dw, int64_t N,
-           int64_t H, int64_t W, int64_t Ci, int64_t Co, int64_t k, int64_t d) {
+void WGrad(ffi::ThreadPool& pool, const Input& x, const float* g, float* dw, int64_t N,
+           int64_t H, int64_t W, int64_t Co, int64_t k, int64_t d) {
+  const int64_t Ci = x.maps();
   const __mmask16 last = static_cast<__mmask16>((1u << (Co - (NV - 1) * 16)) - 1);
   const int64_t Wp = W + 2 * d * (k / 2);
-  ForEachImageAndTap(pool, x, g, dw, N, H, W, Ci, Ci, Co, k, d,
+  ForEachImageAndTap(pool, x, g, dw, N, H, W, Ci, Co, k, d,
                      [&](const float* xp, const float* gn, int64_t off, float* dwt) {
     int64_t ci0 = 0;
     for (; Ci - ci0 >= CB; ci0 += CB)
@@ -341,10 +390,11 @@ void WGradBlock8(const float* xp, int64_t Wp, int64_t Cp, int64_t Ci, int64_t c0
   }
 }
 
-void WGrad8(ffi::ThreadPool& pool, const float* x, const float* g, float* dw, int64_t N,
-            int64_t H, int64_t W, int64_t Ci, int64_t Co, int64_t k, int64_t d) {
+void WGrad8(ffi::ThreadPool& pool, const Input& x, const float* g, float* dw, int64_t N,
+            int64_t H, int64_t W, int64_t Co, int64_t k, int64_t d) {
+  const int64_t Ci = x.maps();
   const int64_t Wp = W + 2 * d * (k / 2), Cp = (Ci + 1) / 2 * 2, pairs = Cp / 2;
-  ForEachImageAndTap(pool, x, g, dw, N, H, W, Ci, Cp, Co, k, d,
+  ForEachImageAndTap(pool, x, g, dw, N, H, W, Cp, Co, k, d,
                      [&](const float* xd, const float* gn, int64_t off, float* dwt) {
     int64_t c0 = 0;
     for (; pairs - c0 >= 8; c0 += 8)
@@ -362,30 +412,28 @@ void WGrad8(ffi::ThreadPool& pool, const float* x, const float* g, float* dw, in
   });
 }
 
-ffi::Error WeightGradient(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> g,
-                          ffi::ResultBuffer<ffi::F32> dw, int64_t k, int64_t dilation,
-                          ffi::ThreadPool pool) {
-  const auto xd = x.dimensions();
+// dw of conv([xa, xb], w) for the output cotangent g.
+ffi::Error WeightGradient(ffi::Buffer<ffi::F32> xa, ffi::Buffer<ffi::F32> xb,
+                          ffi::Buffer<ffi::F32> g, ffi::ResultBuffer<ffi::F32> dw, int64_t k,
+                          int64_t dilation, ffi::ThreadPool pool) {
+  const auto ad = xa.dimensions();
   const auto gd = g.dimensions();
-  const size_t r = xd.size();
-  bool ok = r >= 3 && gd.size() == r && k >= 1 && k % 2 == 1 && dilation >= 1 &&
-            gd[r - 1] >= 1 && gd[r - 1] <= 32;
-  for (size_t i = 0; ok && i + 1 < r; ++i) ok = xd[i] == gd[i];
+  const size_t r = ad.size();
+  int64_t N = 1, Ng = 1;
+  const bool ok = SameLeading(ad, xb.dimensions(), N) && SameLeading(ad, gd, Ng) && k >= 1 &&
+                  k % 2 == 1 && dilation >= 1 && gd[r - 1] >= 1 && gd[r - 1] <= 32;
   if (!ok)
     return ffi::Error::InvalidArgument(
-        "dtrack weight gradient: x (..., H, W, C_in) and g (..., H, W, C_out) with the same "
-        "leading dims, C_out at most 32, k odd, dilation >= 1");
-  int64_t N = 1;
-  for (size_t i = 0; i + 3 < r; ++i) N *= xd[i];
-  const int64_t H = xd[r - 3], W = xd[r - 2], Ci = xd[r - 1], Co = gd[r - 1];
+        "dtrack weight gradient: xa (..., H, W, C_a), xb (..., H, W, C_b) and g (..., H, W, "
+        "C_out) with the same leading dims, C_out at most 32, k odd, dilation >= 1");
+  const Input x{xa.typed_data(), ad[r - 1], xb.typed_data(), xb.dimensions()[r - 1]};
+  const int64_t H = ad[r - 3], W = ad[r - 2], Co = gd[r - 1];
   if (Co <= 8)
-    WGrad8(pool, x.typed_data(), g.typed_data(), dw->typed_data(), N, H, W, Ci, Co, k, dilation);
+    WGrad8(pool, x, g.typed_data(), dw->typed_data(), N, H, W, Co, k, dilation);
   else if (Co <= 16)
-    WGrad<1, 16>(pool, x.typed_data(), g.typed_data(), dw->typed_data(), N, H, W, Ci, Co, k,
-                 dilation);
+    WGrad<1, 16>(pool, x, g.typed_data(), dw->typed_data(), N, H, W, Co, k, dilation);
   else
-    WGrad<2, 12>(pool, x.typed_data(), g.typed_data(), dw->typed_data(), N, H, W, Ci, Co, k,
-                 dilation);
+    WGrad<2, 12>(pool, x, g.typed_data(), dw->typed_data(), N, H, W, Co, k, dilation);
   return ffi::Error::Success();
 }
 
@@ -444,7 +492,7 @@ void OneMap(ffi::ThreadPool& pool, const float* x, const float* w, float* y, int
   for (int64_t t = 0; t < taps; ++t) offsets[t] = (t / k) * d * row + (t % k) * d * C;
   __mmask16 heads = 0;  // the first lane of every run of C
   for (int l = 0; l < 16; l += C) heads |= static_cast<__mmask16>(1u << l);
-  ForEachRowChunk(pool, x, N, H, W, C, C, p, 2.0 * N * H * W * C * taps,
+  ForEachRowChunk(pool, Input{x, C, nullptr, 0}, N, H, W, C, p, 2.0 * N * H * W * C * taps,
                   [&](int64_t n, int64_t i0, int64_t i1, const float* xp) {
     for (int64_t i = i0; i < i1; ++i) {
       const float* xr = xp + (i - i0) * row;
@@ -502,7 +550,8 @@ void OneMapWeightGradient(ffi::ThreadPool& pool, const float* x, const float* g,
   const int64_t p = d * (k / 2), Wp = W + 2 * p, row = Wp * C, len = W * C;
   const OneMapRows sweep_rows = kOneMapRows[k / 2];  // k odd and at most 11 (OneMapGradient)
   std::fill(dw, dw + k * k * C, 0.f);
-  ForEachImageOverUnits(pool, x, N, H, W, C, C, p, k, 2.0 * N * H * W * C * k * k,
+  ForEachImageOverUnits(pool, Input{x, C, nullptr, 0}, N, H, W, C, p, k,
+                        2.0 * N * H * W * C * k * k,
                         [&](int64_t n, const float* xp, int64_t a0, int64_t a1) {
     thread_local std::vector<float> ge, lanes;
     ge.resize(H * len);
@@ -561,12 +610,14 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(DtrackConvSame, ConvSame,
                               ffi::Ffi::Bind()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Attr<int64_t>("dilation")
                                   .Ctx<ffi::ThreadPool>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DtrackConvWeightGradient, WeightGradient,
                               ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>()
