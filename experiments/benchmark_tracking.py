@@ -32,7 +32,8 @@ experiments.moving_sensor on the 45 x 45 grid:
     best rate of the network's own convolutions run alone on that core, as a fraction of the
     measured dtrack step;
   * table `time_breakdown`: where dtrack's step of each of those rows spends its time, from a
-    jax.profiler trace: forward, input-gradient and weight-gradient convolutions, other work.
+    jax.profiler trace: forward, input-gradient and weight-gradient convolutions, other work;
+    row `<row>` on XLA's kernels, `<row>_native` on the native ones.
 Ratios are against the reference from the same run, so they hold on other machines too.
 Writes results/benchmark_tracking/<preset>/metrics.json; docs/performance.md explains the numbers.
 """
@@ -563,7 +564,9 @@ def _row_vs_pytorch(cfg: Config, row: str, core: int, with_torch: bool,
                 forward[f"{name}_forward"] = ("torch", f"forward/{mode}")
         commands = {**train, **forward}
         times = _median_times(workers, commands, cfg.pytorch_repeats)
-        breakdown = workers["jax"]("profile")
+        breakdown = {row: workers["jax"]("profile")}
+        if with_native:
+            breakdown[f"{row}_native"] = workers["jax_native"]("profile")
         rates = {f"dtrack {k}": v for k, v in workers["jax"]("peak").items()}
         if with_native:
             rates.update({f"dtrack {k}": v for k, v in workers["jax_native"]("peak").items()
@@ -740,8 +743,8 @@ def _vs_pytorch(cfg: Config) -> tuple[dict, dict, dict]:
     core = cfg.core if cfg.core >= 0 else max(os.sched_getaffinity(0))
     vs, floor, breakdown = {}, {}, {}
     for row in cfg.pytorch_rows:
-        vs[row], floor[row], breakdown[row] = _row_vs_pytorch(cfg, row, core, with_torch,
-                                                              with_native)
+        vs[row], floor[row], profiles = _row_vs_pytorch(cfg, row, core, with_torch, with_native)
+        breakdown.update(profiles)
         print(row, {k: (round(v, 4) if isinstance(v, float) else v) for k, v in vs[row].items()},
               flush=True)
     if not with_torch:
