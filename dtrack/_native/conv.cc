@@ -220,7 +220,7 @@ void Convolve(ffi::ThreadPool& pool, const Input& x, const float* w, float* y, i
 
 // Convolve with the input map counts of the tracker cells compiled in, so that the pixels of a
 // block sit at constant offsets from one pointer (with the count a variable, GCC runs out of
-// registers for their addresses, and the forward runs 12-27% slower).
+// registers for their addresses, and the forward is slower).
 template <bool kPairs>
 void ConvolveMaps(ffi::ThreadPool& pool, const Input& x, const float* w, float* y, int64_t N,
                   int64_t H, int64_t W, int64_t Co, int64_t k, int64_t d) {
