@@ -79,13 +79,19 @@ def _use_native(shape_ok: bool) -> bool:
             and native.available(quiet=not _NATIVE[1]))
 
 
+def _parts(x) -> tuple[tuple[jax.Array, ...], tuple[int, ...], jnp.dtype | None]:
+    """`x` (an array, or a tuple read as the concatenation of its arrays along the maps) as
+    `(parts, shape of the concatenation, the parts' dtype or None where they differ)`."""
+    parts = tuple(x) if isinstance(x, tuple) else (x,)
+    dtype = parts[0].dtype if all(p.dtype == parts[0].dtype for p in parts) else None
+    return parts, parts[0].shape[:-1] + (sum(p.shape[-1] for p in parts),), dtype
+
+
 def _forward(x, w: jax.Array, dilation: int) -> jax.Array:
     """The convolution of `x`, an array or a tuple of arrays read as their concatenation along
     the maps (which the native kernels never write out)."""
-    parts = tuple(x) if isinstance(x, tuple) else (x,)
-    shape = parts[0].shape[:-1] + (sum(p.shape[-1] for p in parts),)
-    if _use_native(native.supports(shape, w.shape, parts[0].dtype)
-                   and all(p.dtype == parts[0].dtype for p in parts)):
+    parts, shape, dtype = _parts(x)
+    if _use_native(dtype is not None and native.supports(shape, w.shape, dtype)):
         return native.conv_same(parts, w, dilation)
     x = parts[0] if len(parts) == 1 else jnp.concatenate(parts, -1)
     pad = _padding(w.shape[0], dilation)
@@ -113,10 +119,8 @@ def weight_gradient(x, g: jax.Array, k: int, dilation: int,
     C_out)`: 'VALID' convolutions in which the input channels play the batch, the batch the
     input features and the cotangent the (H x W) kernel, so each output position is one tap.
     `x` may be a tuple of arrays, read as their concatenation along the maps."""
-    parts = tuple(x) if isinstance(x, tuple) else (x,)
-    shape = parts[0].shape[:-1] + (sum(p.shape[-1] for p in parts),)
-    if _use_native(native.supports_gradient(shape, g.shape, parts[0].dtype)
-                   and all(p.dtype == parts[0].dtype for p in parts)):
+    parts, shape, dtype = _parts(x)
+    if _use_native(dtype is not None and native.supports_gradient(shape, g.shape, dtype)):
         return native.weight_gradient(parts, g, k, dilation)
     x = parts[0] if len(parts) == 1 else jnp.concatenate(parts, -1)
     pad = _padding(k, dilation)

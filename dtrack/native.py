@@ -154,12 +154,13 @@ def _two_parts(x) -> tuple[jax.Array, jax.Array]:
     return parts[0], rest
 
 
-def _joined_shape(x) -> tuple[int, ...]:
+def _joined(x) -> tuple[tuple[int, ...], jnp.dtype]:
+    """Shape and dtype of the concatenation that `x` (an array or a tuple of arrays) stands for."""
     parts = tuple(x) if isinstance(x, (tuple, list)) else (x,)
     if any(q.shape[:-1] != parts[0].shape[:-1] or q.dtype != parts[0].dtype for q in parts):
         raise ValueError(f"dtrack.native: the parts of x must share (..., H, W) and dtype, got "
                          f"{[(q.shape, str(q.dtype)) for q in parts]}")
-    return parts[0].shape[:-1] + (sum(q.shape[-1] for q in parts),)
+    return parts[0].shape[:-1] + (sum(q.shape[-1] for q in parts),), parts[0].dtype
 
 
 def conv_same(x, w: jax.Array, dilation: int) -> jax.Array:
@@ -168,8 +169,7 @@ def conv_same(x, w: jax.Array, dilation: int) -> jax.Array:
     a tuple of arrays, convolved as their concatenation along the maps without writing it out
     (a cell's `(x, h)`). Needs `available()` and `supports(...)`; no derivative of its own
     (dtrack.conv's custom VJP provides it)."""
-    shape = _joined_shape(x)
-    dtype = (x[0] if isinstance(x, (tuple, list)) else x).dtype
+    shape, dtype = _joined(x)
     if not supports(shape, w.shape, dtype) or shape[-1] != w.shape[2]:
         raise ValueError(f"dtrack.native.conv_same: needs float32, at most {MAX_FEATURES} maps "
                          f"out and a number of maps in that `supports` takes, got x {shape} "
@@ -195,8 +195,7 @@ def weight_gradient(x, g: jax.Array, k: int, dilation: int) -> jax.Array:
     """`dw[a, b, i, o] = sum_{n,y,x} xpad[n, y + a d, x + b d, i] g[n, y, x, o]`, the kernel
     gradient of `conv_same` (and of `dtrack.conv.conv2d`): x `(..., H, W, C_in)` (or a tuple
     of arrays, as in `conv_same`), g `(..., H, W, C_out)` -> `(k, k, C_in, C_out)`."""
-    shape = _joined_shape(x)
-    dtype = (x[0] if isinstance(x, (tuple, list)) else x).dtype
+    shape, dtype = _joined(x)
     if not supports_gradient(shape, g.shape, dtype) or shape[:-1] != g.shape[:-1]:
         raise ValueError(f"dtrack.native.weight_gradient: needs float32, the same leading dims "
                          f"and at most {MAX_GRADIENT_FEATURES} output maps, got x {shape} "
@@ -292,6 +291,7 @@ def _batch_split(local, batched: tuple[bool, ...], summed: bool, rule, n_static:
 
     split.def_partition(partition=partition, infer_sharding_from_operands=infer,
                         sharding_rule=rule)
+    split.batched = batched  # read by _per_shard, which folds the batched arrays' leading dims
     return split
 
 
@@ -310,15 +310,14 @@ _one_map_gradient_split = _batch_split(_one_map_gradient, (True, True), True,
 
 def _per_shard(split, local, arrays, *static, summed: bool = False):
     """`local(*static, *arrays)`, through `split` (its partitioned form) when JAX sees more
-    than one device. The leading dims of the batched arrays (all but a forward's kernel) are
-    folded into one."""
+    than one device. The leading dims of the arrays that `split` batches (all but a forward's
+    kernel) are folded into one."""
     if jax.device_count() == 1:
         return local(*static, *arrays)
     lead = arrays[0].shape[:-3]
     n = math.prod(lead)
-    batched = (True,) * len(arrays) if summed else (True,) * (len(arrays) - 1) + (False,)
     arrays = tuple(a.reshape((n,) + a.shape[len(lead):]) if b else a
-                   for a, b in zip(arrays, batched))
+                   for a, b in zip(arrays, split.batched))
 
     # custom_partitioning has no batching rule: under vmap, the plain call (looped by its
     # vmap_method) instead.
