@@ -85,6 +85,24 @@ def test_a_cells_parts_are_convolved_without_writing_out_their_concatenation(map
 
 
 @needs_kernel
+@pytest.mark.parametrize("maps,c_out,k", [(16, 16, 5), (16, 8, 5), (10, 8, 3), (6, 5, 3),
+                                           (16, 1, 7), (8, 1, 7)])
+def test_a_pixels_sums_do_not_depend_on_the_block_it_falls_in(maps, c_out, k):
+    # The kernels sweep a row in blocks of pixels and end it with one shorter block. Widening
+    # the image by zeros on the right moves every pixel into other blocks, and leaves each
+    # pixel of the narrow image the same neighbourhood: its output must be the same bits.
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.normal(size=(2, 6, 45, maps)), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(k, k, maps, c_out)), jnp.float32)
+    conv_fn = native.conv_one_map if c_out == 1 else native.conv_same
+    narrow = np.asarray(conv_fn(x, w, 1))
+    for extra in range(1, 16):
+        wide = jnp.pad(x, ((0, 0), (0, 0), (0, extra), (0, 0)))
+        np.testing.assert_array_equal(np.asarray(conv_fn(wide, w, 1))[:, :, :45], narrow,
+                                      err_msg=f"{extra} columns more")
+
+
+@needs_kernel
 def test_native_weight_gradient_takes_up_to_32_output_maps_and_any_input_maps():
     x = jax.random.normal(jax.random.key(0), (2, 14, 15, 33))
     g = jax.random.normal(jax.random.key(1), (2, 14, 15, 27))

@@ -174,6 +174,21 @@ inline void Block8(const float* __restrict xp, int64_t Cin, const float* __restr
   }
 }
 
+// The last r < R pixels of a row as one block of r (one pixel at a time, each multiply would
+// wait on the one before it: with 45 pixels a row and blocks of 12, the 9 left over took as
+// long as the 36 before them). Each pixel's sums run in the same order whatever the block.
+template <bool kPairs, int kC, int R>
+inline void Tail(int64_t r, const float* xp, int64_t Cp, const float* w, const int64_t* offsets,
+                 int64_t taps, float* out, int64_t Co, __mmask16 mask) {
+  if constexpr (R > 0) {
+    if (r != R) return Tail<kPairs, kC, R - 1>(r, xp, Cp, w, offsets, taps, out, Co, mask);
+    if constexpr (kPairs)
+      Block8<R, kC>(xp, Cp, w, offsets, taps, out, Co);
+    else
+      Block16<R, kC>(xp, Cp, w, offsets, taps, out, Co, mask);
+  }
+}
+
 template <bool kPairs, int kC>
 void Convolve(ffi::ThreadPool& pool, const Input& x, const float* w, float* y, int64_t N,
               int64_t H, int64_t W, int64_t Co, int64_t k, int64_t d) {
@@ -208,12 +223,9 @@ void Convolve(ffi::ThreadPool& pool, const Input& x, const float* w, float* y, i
         else
           Block16<XB, kC>(xr + j * Cp, Cp, wr.data(), offsets.data(), k * k, yr + j * Co, Co, mask);
       }
-      for (; j < W; ++j) {
-        if (kPairs)
-          Block8<1, kC>(xr + j * Cp, Cp, wr.data(), offsets.data(), k * k, yr + j * Co, Co);
-        else
-          Block16<1, kC>(xr + j * Cp, Cp, wr.data(), offsets.data(), k * k, yr + j * Co, Co, mask);
-      }
+      if (j < W)
+        Tail<kPairs, kC, XB - 1>(W - j, xr + j * Cp, Cp, wr.data(), offsets.data(), k * k,
+                                 yr + j * Co, Co, mask);
     }
   });
 }
@@ -482,6 +494,16 @@ inline void OneMapBlock(const float* __restrict xr, const float* __restrict wt,
                         _mm512_maskz_compress_ps(heads, RunSums(acc[NV - 1], C)));
 }
 
+// The last `left` < 16 kOneMapVectors floats of a row, r <= R vectors, as one block (as Tail).
+template <int R>
+inline void OneMapTail(int64_t r, const float* xr, const float* wt, const int64_t* offsets,
+                       int64_t taps, int64_t left, int64_t C, __mmask16 heads, float* out) {
+  if constexpr (R > 0) {
+    if (r != R) return OneMapTail<R - 1>(r, xr, wt, offsets, taps, left, C, heads, out);
+    OneMapBlock<R>(xr, wt, offsets, taps, left, C, heads, out);
+  }
+}
+
 void OneMap(ffi::ThreadPool& pool, const float* x, const float* w, float* y, int64_t N,
             int64_t H, int64_t W, int64_t C, int64_t k, int64_t d) {
   const int64_t p = d * (k / 2), Wp = W + 2 * p, taps = k * k, row = Wp * C, len = W * C;
@@ -501,9 +523,9 @@ void OneMap(ffi::ThreadPool& pool, const float* x, const float* w, float* y, int
       for (; len - q >= 16 * kOneMapVectors; q += 16 * kOneMapVectors)
         OneMapBlock<kOneMapVectors>(xr + q, wt.data(), offsets.data(), taps,
                                     16 * kOneMapVectors, C, heads, yr + q / C);
-      for (; q < len; q += 16)
-        OneMapBlock<1>(xr + q, wt.data(), offsets.data(), taps, std::min<int64_t>(16, len - q),
-                       C, heads, yr + q / C);
+      if (q < len)
+        OneMapTail<kOneMapVectors>((len - q + 15) / 16, xr + q, wt.data(), offsets.data(),
+                                   taps, len - q, C, heads, yr + q / C);
     }
   });
 }
