@@ -174,9 +174,9 @@ inline void Block8(const float* __restrict xp, int64_t Cin, const float* __restr
   }
 }
 
-// The last r < R pixels of a row as one block of r (one pixel at a time, each multiply would
-// wait on the one before it: with 45 pixels a row and blocks of 12, the 9 left over took as
-// long as the 36 before them). Each pixel's sums run in the same order whatever the block.
+// The last r <= R pixels of a row as one block of r: taken one pixel at a time, each multiply
+// would wait on the one before it (a 45-pixel row leaves 3 after blocks of 14, 9 after blocks
+// of 12). Each pixel's sums run in the same order whatever the block.
 template <bool kPairs, int kC, int R>
 inline void Tail(int64_t r, const float* xp, int64_t Cp, const float* w, const int64_t* offsets,
                  int64_t taps, float* out, int64_t Co, __mmask16 mask) {
