@@ -8,11 +8,15 @@ channel dims last: `(..., H, W, C)`.
 from __future__ import annotations
 
 import math
+from functools import partial
 
 import jax
 import jax.numpy as jnp
+from jax.custom_derivatives import SymbolicZero
 
 from dtrack.configs import LayerSpec, TrackerConfig
+from dtrack import conv as _conv
+from dtrack import native
 from dtrack.conv import add_bias, conv2d, conv2d_one_map
 from dtrack.dynconv import dynamic_conv
 from dtrack.layout_net import init_layout_net, layout_context
@@ -77,6 +81,8 @@ def gru_step(params: Params, h: jax.Array, x: jax.Array, spec: LayerSpec,
       h': `(..., H, W, C)`.
     """
     c, ctx = spec.features, ctx or {}
+    if "kernels" not in ctx and _conv.fused_cell_applies():
+        return _fused_gru_step(params, h, x, spec, ctx)
     gates = conv2d((x, h), params["w_gates"], spec.dilation)
     gates = jax.nn.sigmoid(add_bias(gates, params["b_gates"], ctx.get("b_gates")))
     f, r = gates[..., :c], gates[..., c:]
@@ -88,6 +94,83 @@ def gru_step(params: Params, h: jax.Array, x: jax.Array, spec: LayerSpec,
         cand = conv2d(z, params["w_cand"], spec.dilation)
         cand = jnp.tanh(add_bias(cand, params["b_cand"], ctx.get("b_cand")))
     return f * h + (1.0 - f) * cand
+
+
+# ----------------------------------------------------------------------------- fused cell
+# `dtrack.conv.fused_cell`: the same update with its elementwise stages on dtrack.native and a
+# backward pass written out. Autodiff of the update stores 144 maps a step for a 16-map layer and
+# XLA:CPU runs its backward arithmetic as several fusions that read slices of the scan's stacked
+# residuals and of the convolutions' outputs, unvectorised; here the forward stores the gates,
+# r h and the candidate (64 maps), and each stage reads whole arrays once.
+def _fused_gru_step(params: Params, h: jax.Array, x: jax.Array, spec: LayerSpec,
+                    ctx: dict) -> jax.Array:
+    lead = h.shape[:-3]
+
+    def fold(a):
+        return a.reshape((-1,) + a.shape[-3:])
+
+    def full(b):  # a layout context's per-image bias, over all of h's leading dims
+        return None if b is None else fold(jnp.broadcast_to(b, lead + b.shape[-3:]))
+
+    out = _fused_gru(int(spec.dilation), params["w_gates"], params["w_cand"],
+                     params["b_gates"], params["b_cand"], full(ctx.get("b_gates")),
+                     full(ctx.get("b_cand")), fold(x), fold(h))
+    return out.reshape(h.shape)
+
+
+def _bias_sum(g: jax.Array, b: jax.Array | None) -> jax.Array | None:
+    """The cotangent of a bias `b` broadcast to `g`'s shape: `g` summed over the broadcast (a
+    per-pixel bias's over the batch as adds in turn, which XLA:CPU runs faster than its
+    reduction)."""
+    if b is None:
+        return None
+    extra = g.ndim - b.ndim
+    if extra == 1 and g.shape[0] <= 16:
+        out = g[0]
+        for i in range(1, g.shape[0]):
+            out = out + g[i]
+        return out.astype(b.dtype)
+    return g.sum(tuple(range(extra))).astype(b.dtype) if extra else g.astype(b.dtype)
+
+
+def _fused_forward(dilation, wg, wc, bg, bc, dbg, dbc, x, h):
+    g, rh = native.gru_forward_gates(_conv._forward((x, h), wg, dilation),
+                                     bg if dbg is None else add_bias(dbg, bg), h)
+    out, cand = native.gru_forward_cand(_conv._forward((x, rh), wc, dilation),
+                                        bc if dbc is None else add_bias(dbc, bc), g, h)
+    return out, (g, rh, cand)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _fused_gru(dilation, wg, wc, bg, bc, dbg, dbc, x, h):
+    return _fused_forward(dilation, wg, wc, bg, bc, dbg, dbc, x, h)[0]
+
+
+def _fused_gru_fwd(dilation, *args):
+    values = tuple(None if a is None else a.value for a in args)
+    out, (g, rh, cand) = _fused_forward(dilation, *values)
+    x_wanted = jnp.zeros((int(args[-2].perturbed), 0))  # static: whether dx is wanted
+    return out, (*values, g, rh, cand, x_wanted)
+
+
+def _fused_gru_bwd(dilation, res, dn):
+    wg, wc, bg, bc, dbg, dbc, x, h, g, rh, cand, x_wanted = res
+    if isinstance(dn, SymbolicZero):
+        dn = jnp.zeros(dn.shape, dn.dtype)
+    cx, k = x.shape[-1], wg.shape[0]
+    lo = 0 if x_wanted.shape[0] else cx  # the input maps whose cotangent is computed
+    dpc = native.gru_backward_a(dn, g, cand)
+    dxr = _conv._input_grad(dpc, wc[:, :, lo:], dilation)
+    dpg = native.gru_backward_b(dn, g, h, cand, dxr)
+    dxh = _conv._input_grad(dpg, wg[:, :, lo:], dilation)
+    dh, dx = native.gru_backward_c(dn, g, dxr, dxh)
+    dwg = _conv.weight_gradient((x, h), dpg, k, dilation).astype(wg.dtype)
+    dwc = _conv.weight_gradient((x, rh), dpc, k, dilation).astype(wc.dtype)
+    return (dwg, dwc, _bias_sum(dpg, bg), _bias_sum(dpc, bc), _bias_sum(dpg, dbg),
+            _bias_sum(dpc, dbc), dx.astype(x.dtype) if lo == 0 else None, dh.astype(h.dtype))
+
+
+_fused_gru.defvjp(_fused_gru_fwd, _fused_gru_bwd, symbolic_zeros=True)
 
 
 def rnn_step(params: Params, h: jax.Array, x: jax.Array, spec: LayerSpec) -> jax.Array:

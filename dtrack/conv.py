@@ -91,7 +91,8 @@ def _forward(x, w: jax.Array, dilation: int) -> jax.Array:
     """The convolution of `x`, an array or a tuple of arrays read as their concatenation along
     the maps (which the native kernels never write out)."""
     parts, shape, dtype = _parts(x)
-    if _use_native(dtype is not None and native.supports(shape, w.shape, dtype)):
+    if _use_native(dtype is not None and native.supports(shape, w.shape, dtype,
+                                                         wide=_FUSED[0])):
         return native.conv_same(parts, w, dilation)
     x = parts[0] if len(parts) == 1 else jnp.concatenate(parts, -1)
     pad = _padding(w.shape[0], dilation)
@@ -217,6 +218,39 @@ def native_from_env(value: str | None) -> bool:
 # read at trace time by _forward, weight_gradient and _one_map: [on, asked for explicitly]
 _NATIVE = [native_from_env(os.environ.get("DTRACK_NATIVE_CONV")),
            os.environ.get("DTRACK_NATIVE_CONV") == "1"]
+
+
+def fused_from_env(value: str | None) -> bool:
+    """`DTRACK_FUSED_CELL`: "1" on, unset, empty or "0" off; anything else is an error."""
+    if value in (None, "", "0", "1"):
+        return value == "1"
+    raise ValueError(f"DTRACK_FUSED_CELL must be 0 or 1 (or unset), got {value!r}")
+
+
+_FUSED = [fused_from_env(os.environ.get("DTRACK_FUSED_CELL"))]  # read at trace time
+
+
+def fused_cell_applies() -> bool:
+    """Whether a GRU update traced now takes the fused path (`fused_cell`): switched on, the
+    custom VJPs in use, the native kernels available, one device."""
+    return _FUSED[0] and _CUSTOM[0] and _use_native(jax.device_count() == 1)
+
+
+@contextlib.contextmanager
+def fused_cell(enabled: bool = True):
+    """Inside this context, GRU updates (but Dynamic Kernels' candidate) trace onto the fused
+    cell: the elementwise stages on `dtrack.native`'s kernels, a hand-written backward pass,
+    and the native forward kernel for up to 32 maps out (the 16-map layers' gates). Needs the
+    native kernels on one device; elsewhere the update stays as it is. Off by default
+    (`DTRACK_FUSED_CELL=1` turns it on for a process): it sums and rounds differently, so its
+    values agree with the default path to float rounding, and the committed results were made
+    on the default path. Affects what is traced inside it only."""
+    previous = _FUSED[0]
+    _FUSED[0] = bool(enabled)
+    try:
+        yield
+    finally:
+        _FUSED[0] = previous
 
 
 def add_bias(x: jax.Array, *biases: jax.Array | None) -> jax.Array:

@@ -42,6 +42,8 @@ MAX_FEATURES = 16
 """`conv_same` takes convolutions with at most this many output maps, and as many input maps or
 up to MAX_INPUT_FEATURES that are not a multiple of 8 (XLA runs those on YNNPACK's fast path
 otherwise, as fast as this kernel: `supports`)."""
+MAX_WIDE_FEATURES = 32
+"""With `wide` (the fused cell), up to this many output maps, and 32 input maps as well."""
 MAX_INPUT_FEATURES = 64
 MAX_GRADIENT_FEATURES = 32
 """`weight_gradient` takes kernels with at most this many output maps (any number in)."""
@@ -118,7 +120,12 @@ def available(quiet: bool = False) -> bool:
                                             platform="cpu")
                 for target, symbol in ((GRADIENT_TARGET, lib.DtrackConvWeightGradient),
                                        (ONE_MAP_TARGET, lib.DtrackConvOneMap),
-                                       (ONE_MAP_GRADIENT_TARGET, lib.DtrackConvOneMapGradient)):
+                                       (ONE_MAP_GRADIENT_TARGET, lib.DtrackConvOneMapGradient),
+                                       ("dtrack_gru_forward_gates", lib.DtrackGruForwardGates),
+                                       ("dtrack_gru_forward_cand", lib.DtrackGruForwardCand),
+                                       ("dtrack_gru_backward_a", lib.DtrackGruBackwardA),
+                                       ("dtrack_gru_backward_b", lib.DtrackGruBackwardB),
+                                       ("dtrack_gru_backward_c", lib.DtrackGruBackwardC)):
                     jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(symbol),
                                                 platform="cpu")
                 _STATE["ok"] = True
@@ -132,14 +139,18 @@ def available(quiet: bool = False) -> bool:
     return _STATE["ok"]
 
 
-def supports(x_shape, w_shape, dtype) -> bool:
+def supports(x_shape, w_shape, dtype, wide: bool = False) -> bool:
     """Whether `conv_same` takes this convolution: float32, at most MAX_FEATURES maps out, and
     at most MAX_FEATURES in or up to MAX_INPUT_FEATURES in that are not a multiple of 8 (where
     XLA:CPU runs a convolution on YNNPACK at this kernel's rate or better, one-core probes:
     24 or 32 maps to 16 at 75-98 GFLOP/s on either; 17, 18 or 31 maps in, XLA 29-58, this
-    kernel 69-82). Static: read at trace time."""
+    kernel 69-82). With `wide`, also up to MAX_WIDE_FEATURES out and 32 in (the fused cell's
+    16-map layers, whose elementwise stages read the kernel's output). Static: read at trace
+    time."""
     ci, co = w_shape[2], w_shape[3]
-    return (jnp.dtype(dtype) == jnp.float32 and co <= MAX_FEATURES
+    if wide and co <= MAX_WIDE_FEATURES and ci == MAX_WIDE_FEATURES:
+        return jnp.dtype(dtype) == jnp.float32
+    return (jnp.dtype(dtype) == jnp.float32 and co <= (MAX_WIDE_FEATURES if wide else MAX_FEATURES)
             and (ci <= MAX_FEATURES or (ci <= MAX_INPUT_FEATURES and ci % 8 != 0)))
 
 
@@ -170,8 +181,8 @@ def conv_same(x, w: jax.Array, dilation: int) -> jax.Array:
     (a cell's `(x, h)`). Needs `available()` and `supports(...)`; no derivative of its own
     (dtrack.conv's custom VJP provides it)."""
     shape, dtype = _joined(x)
-    if not supports(shape, w.shape, dtype) or shape[-1] != w.shape[2]:
-        raise ValueError(f"dtrack.native.conv_same: needs float32, at most {MAX_FEATURES} maps "
+    if not supports(shape, w.shape, dtype, wide=True) or shape[-1] != w.shape[2]:
+        raise ValueError(f"dtrack.native.conv_same: needs float32, at most {MAX_WIDE_FEATURES} maps "
                          f"out and a number of maps in that `supports` takes, got x {shape} "
                          f"{dtype}, w {w.shape}")
     return _per_shard(_conv_same_split, _conv_same, (*_two_parts(x), w.astype(jnp.float32)),
@@ -250,6 +261,42 @@ def _one_map_gradient(k, dilation, x, g):
     call = jax.ffi.ffi_call(ONE_MAP_GRADIENT_TARGET, jax.ShapeDtypeStruct(
         (k, k, x.shape[-1]), jnp.float32), vmap_method="sequential")
     return call(x, g, k=np.int64(k), dilation=np.int64(dilation))
+
+
+def _sds(shape):
+    return jax.ShapeDtypeStruct(shape, jnp.float32)
+
+
+def gru_forward_gates(pre, bias, h):
+    """`(g, r h)` with g = sigmoid(pre + bias) = [f, r]; bias `(2C,)`, `(H, W, 2C)` or pre's shape."""
+    return jax.ffi.ffi_call("dtrack_gru_forward_gates", (_sds(pre.shape), _sds(h.shape)),
+                            vmap_method="sequential")(pre, bias, h)
+
+
+def gru_forward_cand(pre, bias, g, h):
+    """`(h', cand)` with cand = tanh(pre + bias), h' = f h + (1 - f) cand."""
+    return jax.ffi.ffi_call("dtrack_gru_forward_cand", (_sds(h.shape), _sds(h.shape)),
+                            vmap_method="sequential")(pre, bias, g, h)
+
+
+def gru_backward_a(dn, g, cand):
+    """`dn (1 - f) (1 - cand^2)`, g = [f, r]: the GRU candidate's pre-activation cotangent."""
+    return jax.ffi.ffi_call("dtrack_gru_backward_a", _sds(dn.shape),
+                            vmap_method="sequential")(dn, g, cand)
+
+
+def gru_backward_b(dn, g, h, cand, dxr):
+    """`[dn (h - cand), drh h] g (1 - g)` with drh = dxr[..., -C:]: the gates' cotangent."""
+    return jax.ffi.ffi_call("dtrack_gru_backward_b", _sds(g.shape),
+                            vmap_method="sequential")(dn, g, h, cand, dxr)
+
+
+def gru_backward_c(dn, g, dxr, dxh):
+    """`(dn f + drh r + dxh[..., -C:], dxr[..., :-C] + dxh[..., :-C])`: (dh, dx)."""
+    c = dn.shape[-1]
+    return jax.ffi.ffi_call("dtrack_gru_backward_c",
+                            (_sds(dn.shape), _sds(dxr.shape[:-1] + (dxr.shape[-1] - c,))),
+                            vmap_method="sequential")(dn, g, dxr, dxh)
 
 
 # ----------------------------------------------------------------------------- several devices

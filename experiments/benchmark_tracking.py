@@ -27,13 +27,15 @@ experiments.moving_sensor on the 45 x 45 grid:
     do; a third worker times dtrack with glibc's default (column `keep_freed_memory_speedup`;
     `*_page_faults` are the minor page faults of a step). These `dtrack_*` columns, and the
     tables above, are dtrack on XLA's kernels (DTRACK_NATIVE_CONV=0); a fourth worker times
-    dtrack as installed, with its native kernels (`dtrack_native_*`, `native_*`);
+    dtrack as installed, with its native kernels (`dtrack_native_*`, `native_*`), and a fifth
+    dtrack with the fused cell (`dtrack.conv.fused_cell`, opt-in: `dtrack_fused_*`, `fused_*`);
   * table `flop_floor`: the convolution FLOPs of a training step (3 x the forward's) over the
     best rate of the network's own convolutions run alone on that core, as a fraction of the
     measured dtrack step;
   * table `time_breakdown`: where dtrack's step of each of those rows spends its time, from a
     jax.profiler trace: forward, input-gradient and weight-gradient convolutions, other work;
-    row `<row>` on XLA's kernels, `<row>_native` on the native ones.
+    row `<row>` on XLA's kernels, `<row>_native` on the native ones, `<row>_fused` with the
+    fused cell.
 Ratios are against the reference from the same run, so they hold on other machines too.
 Writes results/benchmark_tracking/<preset>/metrics.json; docs/performance.md explains the numbers.
 """
@@ -109,6 +111,9 @@ class Config:
     """Also time dtrack with its native kernels (`dtrack.native`, the default where they build;
     DTRACK_NATIVE_CONV=1), columns `dtrack_native_s` and `native_*`. The `dtrack_*` columns and
     the in-process tables are dtrack on XLA's kernels (DTRACK_NATIVE_CONV=0)."""
+    fused: bool = True
+    """Also time dtrack with the fused cell (`dtrack.conv.fused_cell`, DTRACK_FUSED_CELL=1; needs
+    the native kernels), columns `dtrack_fused_s` and `fused_*`."""
     core: int = -1
     """CPU core the one-thread subprocesses are pinned to; -1: the last one this process may use."""
     paper_rows: tuple[str, ...] = ("moving_sensor", "static_intersection", "drive", "recorded")
@@ -341,7 +346,8 @@ def _jax_session(spec: dict, params, batch) -> tuple[dict, dict, object]:
     forward = jax.jit(loss).lower(state[0], batch).compile()
     t2 = time.perf_counter()
     info = {"loss": float(forward(state[0], batch)), "params": dt.count_params(params),
-            "compile_s": t1 - t0, "forward_compile_s": t2 - t1, "native": _native_on()}
+            "compile_s": t1 - t0, "forward_compile_s": t2 - t1, "native": _native_on(),
+            "fused": bool(conv._FUSED[0]) and _native_on()}
 
     def step():
         state[0], state[1], value = train(state[0], state[1], batch)
@@ -363,7 +369,7 @@ def _jax_session(spec: dict, params, batch) -> tuple[dict, dict, object]:
             # the native kernel too, where the cells use it (the decoder's one-map kernel, far
             # slower per FLOP than either, is no candidate for the peak)
             if (info["native"] and not name.startswith("decoder")
-                    and native.supports(xs, ws, x.dtype)):
+                    and native.supports(xs, ws, x.dtype, wide=info["fused"])):
                 f = jax.jit(lambda x, w, d=d: native.conv_same(x, w, d))
                 rates[f"{name} native"] = _best_rate(lambda: jax.block_until_ready(f(x, w)),
                                                      conv_flops(xs, ws))
@@ -533,7 +539,7 @@ def paired_ratio(slow: list[float], fast: list[float]) -> float:
 
 
 def _row_vs_pytorch(cfg: Config, row: str, core: int, with_torch: bool,
-                    with_native: bool) -> tuple[dict, dict, dict]:
+                    with_native: bool, with_fused: bool = False) -> tuple[dict, dict, dict]:
     tcfg, b = row_config(row)
     params = jax.tree.map(np.asarray, dt.init_params(jax.random.key(0), tcfg))
     batch = synthetic_batch(tcfg, b, cfg.seq_len)
@@ -555,6 +561,12 @@ def _row_vs_pytorch(cfg: Config, row: str, core: int, with_torch: bool,
                                             log)
             train["dtrack_native"] = ("jax_native", "train")
             forward["dtrack_native_forward"] = ("jax_native", "forward")
+        if with_fused:  # dtrack with the fused cell, next to the native worker
+            workers["jax_fused"] = _Worker({**spec, "framework": "jax"}, core,
+                                           {**_ONE_THREAD["jax"], "DTRACK_NATIVE_CONV": "1",
+                                            "DTRACK_FUSED_CELL": "1"}, log)
+            train["dtrack_fused"] = ("jax_fused", "train")
+            forward["dtrack_fused_forward"] = ("jax_fused", "forward")
         if with_torch:
             workers["torch"] = _Worker({**spec, "framework": "torch"}, core,
                                        _ONE_THREAD["torch"], log)
@@ -567,10 +579,14 @@ def _row_vs_pytorch(cfg: Config, row: str, core: int, with_torch: bool,
         breakdown = {row: workers["jax"]("profile")}
         if with_native:
             breakdown[f"{row}_native"] = workers["jax_native"]("profile")
+        if with_fused:
+            breakdown[f"{row}_fused"] = workers["jax_fused"]("profile")
         rates = {f"dtrack {k}": v for k, v in workers["jax"]("peak").items()}
-        if with_native:
-            rates.update({f"dtrack {k}": v for k, v in workers["jax_native"]("peak").items()
-                          if k.endswith(" native")})
+        for name in ("jax_native", "jax_fused"):  # the native kernels' rates, the fused
+            if name in workers:                   # cell's wider shapes included
+                for k, v in workers[name]("peak").items():
+                    if k.endswith(" native"):
+                        rates[f"dtrack {k}"] = max(v, rates.get(f"dtrack {k}", 0.0))
         if with_torch:
             rates.update({f"torch {k}": v for k, v in workers["torch"]("peak").items()})
         infos = {k: w.info for k, w in workers.items()}
@@ -610,6 +626,20 @@ def _vs_row(times: dict, infos: dict) -> dict:
         if "compiled" in steps:
             row["native_speedup_vs_compiled"] = paired_ratio(steps["compiled"],
                                                              steps["dtrack_native"])
+    if "jax_fused" in infos:
+        fu = infos["jax_fused"]
+        row.update({"fused_gain": paired_ratio(steps["dtrack_native"], steps["dtrack_fused"]),
+                    "fused_forward_gain": paired_ratio(steps["dtrack_native_forward"],
+                                                       steps["dtrack_fused_forward"]),
+                    "fused_compile_s": fu["compile_s"], "fused_loss": fu["loss"],
+                    "fused_loss_rel_diff": abs(fu["loss"] - jx["loss"]) / abs(jx["loss"])})
+        if "torch" in infos:
+            row["fused_speedup"] = paired_ratio(steps["torch"], steps["dtrack_fused"])
+            row["fused_forward_speedup"] = paired_ratio(steps["torch_forward"],
+                                                        steps["dtrack_fused_forward"])
+        if "compiled" in steps:
+            row["fused_speedup_vs_compiled"] = paired_ratio(steps["compiled"],
+                                                            steps["dtrack_fused"])
     if "torch" in infos:
         tc = infos["torch"]
         row["speedup"] = paired_ratio(steps["torch"], steps["dtrack"])
@@ -639,6 +669,8 @@ def _floor_row(tcfg, batch: int, seq_len: int, times: dict, rates: dict) -> dict
     row.update({f"rate_gflops/{k}": v for k, v in rates.items()})
     if "dtrack_native" in times:
         row["native_fraction"] = floor_s / times["dtrack_native"]["wall"]
+    if "dtrack_fused" in times:
+        row["fused_fraction"] = floor_s / times["dtrack_fused"]["wall"]
     if "torch" in times:
         row["torch_fraction"] = floor_s / times["torch"]["wall"]
     if "compiled" in times:
@@ -743,7 +775,8 @@ def _vs_pytorch(cfg: Config) -> tuple[dict, dict, dict]:
     core = cfg.core if cfg.core >= 0 else max(os.sched_getaffinity(0))
     vs, floor, breakdown = {}, {}, {}
     for row in cfg.pytorch_rows:
-        vs[row], floor[row], profiles = _row_vs_pytorch(cfg, row, core, with_torch, with_native)
+        vs[row], floor[row], profiles = _row_vs_pytorch(cfg, row, core, with_torch, with_native,
+                                                        with_native and cfg.fused)
         breakdown.update(profiles)
         print(row, {k: (round(v, 4) if isinstance(v, float) else v) for k, v in vs[row].items()},
               flush=True)

@@ -584,6 +584,19 @@ def benchmark_vs_pytorch() -> str:
                         ["row", "dtrack, native kernels", "gain over XLA's kernels",
                          "speedup vs eager", "speedup vs compiled", "fraction of the FLOP floor",
                          "loss, relative difference"], native))
+        fused = [[name, seconds(r.get("dtrack_fused_s")), num(r.get("fused_gain"), 2) + "x",
+                  num(r.get("fused_speedup"), 2) + "x",
+                  num(r.get("fused_speedup_vs_compiled"), 2) + "x",
+                  num(get(floor, name, "fused_fraction"), 2),
+                  "-" if r.get("fused_loss_rel_diff") is None
+                  else f"{r['fused_loss_rel_diff']:.0e}"]
+                 for name, r in vs.items() if isinstance(r, dict) and "dtrack_fused_s" in r]
+        if fused:
+            out += ("\n\nWith the fused cell (opt-in, `DTRACK_FUSED_CELL=1`; "
+                    "[below](#the-fused-cell)), in the same run:\n\n" + table(
+                        ["row", "dtrack, fused cell", "gain over the native kernels",
+                         "speedup vs eager", "speedup vs compiled", "fraction of the FLOP floor",
+                         "loss, relative difference"], fused))
         return out
 
     return block(load("benchmark_tracking"), path, body,

@@ -27,7 +27,8 @@ def rel(a, b):
 # (x shape, C_out, k, dilation): odd and even map counts, at most 8 output maps (the paired
 # lanes), 9-16, leading batch dims, dilations, a row shorter than a pixel block.
 CASES = [((2, 11, 13, 10), 7, 5, 1), ((3, 9, 31, 5), 16, 3, 2), ((2, 2, 8, 9, 16), 8, 5, 1),
-         ((1, 12, 12, 3), 13, 7, 1), ((1, 20, 17, 16), 16, 3, 4), ((2, 5, 6, 1), 1, 3, 1)]
+         ((1, 12, 12, 3), 13, 7, 1), ((1, 20, 17, 16), 16, 3, 4), ((2, 5, 6, 1), 1, 3, 1),
+         ((2, 11, 13, 32), 32, 3, 2), ((1, 9, 31, 18), 20, 3, 1), ((1, 10, 17, 32), 16, 3, 1)]
 
 
 @needs_kernel
@@ -41,7 +42,8 @@ def test_native_convolution_and_gradients_match_xla(shape, c_out, k, d):
         return jnp.sum(jnp.sin(f(x, w)))
 
     want = jax.grad(loss, argnums=(0, 1))(x, w, lambda x, w: conv.conv2d_reference(x, w, d))
-    with conv.native_kernels():
+    # the wider shapes go to the kernel with the fused cell only
+    with conv.native_kernels(), conv.fused_cell(c_out > 16 or shape[-1] == 32):
         step = jax.jit(jax.grad(loss, argnums=(0, 1)), static_argnums=2)
         f = lambda x, w: conv.conv2d((x,), w, d)  # noqa: E731
         got = step(x, w, f)
@@ -113,18 +115,24 @@ def test_native_weight_gradient_takes_up_to_32_output_maps_and_any_input_maps():
 
 def test_which_convolutions_the_kernel_takes_and_the_switch_off():
     """At most 16 maps out; in, at most 16, or up to 64 that are not a multiple of 8 (XLA's
-    YNNPACK path is as fast for those); float32 only. Inside `native_kernels(False)` nothing
-    traces to the kernels."""
+    YNNPACK path is as fast for those). With `wide` (the fused cell) up to 32 out, and 32 in (a
+    16-map cell's [x, h]). float32 only. Inside `native_kernels(False)` nothing traces to the
+    kernels."""
     assert native.supports((1, 8, 8, 18), (3, 3, 18, 16), jnp.float32)
     assert not native.supports((1, 8, 8, 32), (3, 3, 32, 16), jnp.float32)
     assert not native.supports((1, 8, 8, 16), (3, 3, 16, 17), jnp.float32)
+    assert native.supports((1, 8, 8, 32), (3, 3, 32, 16), jnp.float32, wide=True)
+    assert native.supports((1, 8, 8, 32), (3, 3, 32, 32), jnp.float32, wide=True)
+    assert native.supports((1, 8, 8, 16), (3, 3, 16, 17), jnp.float32, wide=True)
+    assert not native.supports((1, 8, 8, 16), (3, 3, 16, 33), jnp.float32, wide=True)
+    assert not native.supports((1, 8, 8, 24), (3, 3, 24, 16), jnp.float32, wide=True)
     assert not native.supports((1, 8, 8, 66), (3, 3, 66, 16), jnp.float32)
     assert native.supports((1, 8, 8, 16), (3, 3, 16, 16), jnp.float32)
     assert not native.supports((1, 8, 8, 16), (3, 3, 16, 16), jnp.float64)
     assert native.supports_one_map((1, 8, 8, 8), (7, 7, 8, 1), jnp.float32)
     assert not native.supports_one_map((1, 8, 8, 12), (7, 7, 12, 1), jnp.float32)
-    x = jnp.ones((1, 8, 8, 32))
-    w = jnp.ones((3, 3, 32, 16))
+    x = jnp.ones((1, 8, 8, 24))
+    w = jnp.ones((3, 3, 24, 16))
     with conv.native_kernels():
         hlo = jax.jit(lambda x, w: conv.conv2d(x, w)).lower(x, w).as_text()
     assert native.TARGET not in hlo
@@ -134,7 +142,7 @@ def test_which_convolutions_the_kernel_takes_and_the_switch_off():
                                argnums=(0, 1, 2))).lower(
             jnp.ones((1, 8, 8, 4)), jnp.ones((3, 3, 4, 4)), jnp.ones((7, 7, 4, 1))).as_text()
     assert "dtrack_conv" not in hlo
-    with pytest.raises(ValueError, match="at most 16 maps out"):
+    with pytest.raises(ValueError, match="at most 32 maps out"):
         native.conv_same(x, w, 1)
 
 

@@ -3,9 +3,9 @@
 //
 // Used by dtrack.conv for convolutions with at most 16 input and output maps, which XLA:CPU
 // hands to Eigen's generic kernel at a third to a half of this kernel's rate (see
-// dtrack/native.py and docs/performance.md). Output row by row in blocks of XB pixels, each
-// pixel's output maps in registers (one 16-lane vector), every tap and input map broadcast and
-// multiplied into all of them. For at most 8 output maps, lanes 2*co + p hold input map
+// dtrack/native.py and docs/performance.md), and with the fused cell for up to 32 maps out and
+// 32 in. Output row by row in blocks of XB pixels, each pixel's output maps in registers (one
+// or two 16-lane vectors), every tap and input map broadcast and multiplied into all of them. For at most 8 output maps, lanes 2*co + p hold input map
 // 2c + p, so that the 16 lanes stay busy; the two halves are summed at the end. The forward
 // and weight-gradient kernels read their input as two arrays concatenated along the maps (a
 // cell's [x, h]), copied into the padded rows that the kernels read anyway.
@@ -115,30 +115,42 @@ void ForEachImageOverUnits(ffi::ThreadPool& pool, const Input& x, int64_t N, int
   });
 }
 
-// Up to 16 output maps: weights padded to 16 per (tap, input map). kC is the number of input
-// maps where it is compiled in (ConvolveMaps), else 0 and Cin is. `offsets[t]` is tap t's
-// offset in the padded image. (The loops are written so that GCC keeps `acc` in registers:
+// Up to 16 NV output maps: weights padded to 16 NV per (tap, input map), each pixel's maps in
+// NV vectors, so that one broadcast of an input map feeds NV multiplies. kC is the number of
+// input maps where it is compiled in (ConvolveMaps), else 0 and Cin is. `offsets[t]` is tap
+// t's offset in the padded image. (The loops are written so that GCC keeps `acc` in registers:
 // with the taps as two nested loops it spilled the accumulators on every iteration.)
-template <int XB, int kC>
+template <int XB, int kC, int NV>
 inline void Block16(const float* __restrict xp, int64_t Cin, const float* __restrict w,
                     const int64_t* __restrict offsets, int64_t taps, float* __restrict out,
                     int64_t Co, __mmask16 mask) {
   const int64_t Ci = kC ? kC : Cin;
-  __m512 acc[XB];
+  __m512 acc[XB][NV];
 #pragma GCC unroll 16
-  for (int j = 0; j < XB; ++j) acc[j] = _mm512_setzero_ps();
+  for (int j = 0; j < XB; ++j)
+#pragma GCC unroll 2
+    for (int v = 0; v < NV; ++v) acc[j][v] = _mm512_setzero_ps();
   for (int64_t t = 0; t < taps; ++t) {
     const float* __restrict xb = xp + offsets[t];
-    const float* __restrict wt = w + t * Ci * 16;
+    const float* __restrict wt = w + t * Ci * 16 * NV;
     for (int64_t ci = 0; ci < Ci; ++ci) {
-      const __m512 wv = _mm512_loadu_ps(wt + ci * 16);
+      __m512 wv[NV];
+#pragma GCC unroll 2
+      for (int v = 0; v < NV; ++v) wv[v] = _mm512_loadu_ps(wt + (ci * NV + v) * 16);
 #pragma GCC unroll 16
-      for (int j = 0; j < XB; ++j)
-        acc[j] = _mm512_fmadd_ps(_mm512_set1_ps(xb[j * Ci + ci]), wv, acc[j]);
+      for (int j = 0; j < XB; ++j) {
+        const __m512 xv = _mm512_set1_ps(xb[j * Ci + ci]);
+#pragma GCC unroll 2
+        for (int v = 0; v < NV; ++v) acc[j][v] = _mm512_fmadd_ps(xv, wv[v], acc[j][v]);
+      }
     }
   }
 #pragma GCC unroll 16
-  for (int j = 0; j < XB; ++j) _mm512_mask_storeu_ps(out + j * Co, mask, acc[j]);
+  for (int j = 0; j < XB; ++j) {
+#pragma GCC unroll 2
+    for (int v = 0; v < NV - 1; ++v) _mm512_storeu_ps(out + j * Co + v * 16, acc[j][v]);
+    _mm512_mask_storeu_ps(out + j * Co + (NV - 1) * 16, mask, acc[j][NV - 1]);
+  }
 }
 
 // Up to 8 output maps: lanes 2*co + p accumulate input map 2c + p (Ci even here).
@@ -177,26 +189,26 @@ inline void Block8(const float* __restrict xp, int64_t Cin, const float* __restr
 // The last r <= R pixels of a row as one block of r: taken one pixel at a time, each multiply
 // would wait on the one before it (a 45-pixel row leaves 3 after blocks of 14, 9 after blocks
 // of 12). Each pixel's sums run in the same order whatever the block.
-template <bool kPairs, int kC, int R>
+template <bool kPairs, int kC, int NV, int R>
 inline void Tail(int64_t r, const float* xp, int64_t Cp, const float* w, const int64_t* offsets,
                  int64_t taps, float* out, int64_t Co, __mmask16 mask) {
   if constexpr (R > 0) {
-    if (r != R) return Tail<kPairs, kC, R - 1>(r, xp, Cp, w, offsets, taps, out, Co, mask);
+    if (r != R) return Tail<kPairs, kC, NV, R - 1>(r, xp, Cp, w, offsets, taps, out, Co, mask);
     if constexpr (kPairs)
       Block8<R, kC>(xp, Cp, w, offsets, taps, out, Co);
     else
-      Block16<R, kC>(xp, Cp, w, offsets, taps, out, Co, mask);
+      Block16<R, kC, NV>(xp, Cp, w, offsets, taps, out, Co, mask);
   }
 }
 
-template <bool kPairs, int kC>
+template <bool kPairs, int kC, int NV>
 void Convolve(ffi::ThreadPool& pool, const Input& x, const float* w, float* y, int64_t N,
               int64_t H, int64_t W, int64_t Co, int64_t k, int64_t d) {
   const int64_t Ci = x.maps();
-  constexpr int XB = kPairs ? 12 : 14;
+  constexpr int XB = 14 - 2 * kPairs;
   const int64_t Cp = kPairs ? (Ci + 1) / 2 * 2 : Ci;  // input maps as stored, padded
   // Weights rearranged once per call: (tap, ci, 16) or (tap, ci / 2, 2 * co + ci % 2).
-  std::vector<float> wr(k * k * Cp * (kPairs ? 8 : 16), 0.f);
+  std::vector<float> wr(k * k * Cp * (kPairs ? 8 : 16 * NV), 0.f);
   for (int64_t t = 0; t < k * k; ++t)
     for (int64_t ci = 0; ci < Ci; ++ci)
       for (int64_t co = 0; co < Co; ++co) {
@@ -204,9 +216,9 @@ void Convolve(ffi::ThreadPool& pool, const Input& x, const float* w, float* y, i
         if (kPairs)
           wr[(t * (Cp / 2) + ci / 2) * 16 + 2 * co + ci % 2] = v;
         else
-          wr[(t * Cp + ci) * 16 + co] = v;
+          wr[(t * Cp + ci) * 16 * NV + co] = v;
       }
-  const __mmask16 mask = static_cast<__mmask16>((1u << Co) - 1);
+  const __mmask16 mask = static_cast<__mmask16>((1u << (Co - 16 * (NV - 1))) - 1);
   const int64_t p = d * (k / 2), Wp = W + 2 * p;
   std::vector<int64_t> offsets(k * k);
   for (int64_t a = 0; a < k; ++a)
@@ -221,10 +233,10 @@ void Convolve(ffi::ThreadPool& pool, const Input& x, const float* w, float* y, i
         if (kPairs)
           Block8<XB, kC>(xr + j * Cp, Cp, wr.data(), offsets.data(), k * k, yr + j * Co, Co);
         else
-          Block16<XB, kC>(xr + j * Cp, Cp, wr.data(), offsets.data(), k * k, yr + j * Co, Co, mask);
+          Block16<XB, kC, NV>(xr + j * Cp, Cp, wr.data(), offsets.data(), k * k, yr + j * Co, Co, mask);
       }
       if (j < W)
-        Tail<kPairs, kC, XB - 1>(W - j, xr + j * Cp, Cp, wr.data(), offsets.data(), k * k,
+        Tail<kPairs, kC, NV, XB - 1>(W - j, xr + j * Cp, Cp, wr.data(), offsets.data(), k * k,
                                  yr + j * Co, Co, mask);
     }
   });
@@ -233,15 +245,16 @@ void Convolve(ffi::ThreadPool& pool, const Input& x, const float* w, float* y, i
 // Convolve with the input map counts of the tracker cells compiled in, so that the pixels of a
 // block sit at constant offsets from one pointer (with the count a variable, GCC runs out of
 // registers for their addresses, and the forward is slower).
-template <bool kPairs>
+template <bool kPairs, int NV>
 void ConvolveMaps(ffi::ThreadPool& pool, const Input& x, const float* w, float* y, int64_t N,
                   int64_t H, int64_t W, int64_t Co, int64_t k, int64_t d) {
   switch (kPairs ? (x.maps() + 1) / 2 * 2 : x.maps()) {  // the maps as Convolve stores them
-    case 8: return Convolve<kPairs, 8>(pool, x, w, y, N, H, W, Co, k, d);
-    case 10: return Convolve<kPairs, 10>(pool, x, w, y, N, H, W, Co, k, d);
-    case 16: return Convolve<kPairs, 16>(pool, x, w, y, N, H, W, Co, k, d);
-    case 18: return Convolve<kPairs, 18>(pool, x, w, y, N, H, W, Co, k, d);
-    default: return Convolve<kPairs, 0>(pool, x, w, y, N, H, W, Co, k, d);
+    case 8: return Convolve<kPairs, 8, NV>(pool, x, w, y, N, H, W, Co, k, d);
+    case 10: return Convolve<kPairs, 10, NV>(pool, x, w, y, N, H, W, Co, k, d);
+    case 16: return Convolve<kPairs, 16, NV>(pool, x, w, y, N, H, W, Co, k, d);
+    case 18: return Convolve<kPairs, 18, NV>(pool, x, w, y, N, H, W, Co, k, d);
+    case 32: return Convolve<kPairs, 32, NV>(pool, x, w, y, N, H, W, Co, k, d);
+    default: return Convolve<kPairs, 0, NV>(pool, x, w, y, N, H, W, Co, k, d);
   }
 }
 
@@ -265,16 +278,18 @@ ffi::Error ConvSame(ffi::Buffer<ffi::F32> xa, ffi::Buffer<ffi::F32> xb, ffi::Buf
   const size_t r = ad.size();
   if (!SameLeading(ad, xb.dimensions(), N) || wd.size() != 4 || wd[0] != wd[1] ||
       wd[0] % 2 == 0 || wd[2] != ad[r - 1] + xb.dimensions()[r - 1] || wd[3] < 1 ||
-      wd[3] > 16 || wd[2] > 64 || dilation < 1)
+      wd[3] > 32 || wd[2] > 64 || dilation < 1)
     return ffi::Error::InvalidArgument(
         "dtrack conv: xa (..., H, W, C_a), xb (..., H, W, C_b) and w (k, k, C_a + C_b, C_out), "
         "k odd, C_a + C_b at most 64 and C_out at most 16, dilation >= 1");
   const Input x{xa.typed_data(), ad[r - 1], xb.typed_data(), xb.dimensions()[r - 1]};
   const int64_t H = ad[r - 3], W = ad[r - 2], Co = wd[3];
   if (Co <= 8)
-    ConvolveMaps<true>(pool, x, w.typed_data(), y->typed_data(), N, H, W, Co, wd[0], dilation);
+    ConvolveMaps<true, 1>(pool, x, w.typed_data(), y->typed_data(), N, H, W, Co, wd[0], dilation);
+  else if (Co <= 16)
+    ConvolveMaps<false, 1>(pool, x, w.typed_data(), y->typed_data(), N, H, W, Co, wd[0], dilation);
   else
-    ConvolveMaps<false>(pool, x, w.typed_data(), y->typed_data(), N, H, W, Co, wd[0], dilation);
+    ConvolveMaps<false, 2>(pool, x, w.typed_data(), y->typed_data(), N, H, W, Co, wd[0], dilation);
   return ffi::Error::Success();
 }
 
@@ -626,7 +641,277 @@ ffi::Error OneMapGradient(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> g,
   return ffi::Error::Success();
 }
 
+// ---- the GRU cell's backward elementwise stages (dtrack.cell), between its two input-gradient
+// convolutions: each reads whole arrays once, where XLA:CPU fuses slices of the scan's stacked
+// residuals and of the convolutions' outputs into several unvectorised loops. The arithmetic is
+// jax.numpy's, operation for operation (no contraction into FMAs), so either computes the same
+// bits. g = [f, r] (2C maps), dn the cotangent of the new state h'.
+#pragma GCC push_options
+#pragma GCC optimize("fp-contract=off")
+
+// dpc = dn (1 - f) (1 - cand^2): the candidate's pre-activation cotangent.
+template <int kC>
+void GruStageA(const float* __restrict dn, const float* __restrict g,
+               const float* __restrict cand, float* __restrict dpc, int64_t P, int64_t Cr) {
+  const int64_t C = kC ? kC : Cr;
+  for (int64_t p = 0; p < P; ++p) {
+    const float* gp = g + p * 2 * C;
+    for (int64_t c = 0; c < C; ++c) {
+      const int64_t i = p * C + c;
+      dpc[i] = (dn[i] * (1.0f - gp[c])) * (1.0f - cand[i] * cand[i]);
+    }
+  }
+}
+
+// dpg = [dn (h - cand), drh h] g (1 - g), drh = dxr[..., Cx:]: the gates' pre-activation cotangent.
+template <int kC>
+void GruStageB(const float* __restrict dn, const float* __restrict g, const float* __restrict h,
+               const float* __restrict cand, const float* __restrict dxr, float* __restrict dpg,
+               int64_t P, int64_t Cc, int64_t Cx) {
+  const int64_t C = kC ? kC : Cc;
+  const int64_t Cr = Cx + C;
+  for (int64_t p = 0; p < P; ++p) {
+    const float* gp = g + p * 2 * C;
+    const float* drh = dxr + p * Cr + Cx;
+    float* out = dpg + p * 2 * C;
+    for (int64_t c = 0; c < C; ++c) {
+      const int64_t i = p * C + c;
+      out[c] = ((dn[i] * (h[i] - cand[i])) * gp[c]) * (1.0f - gp[c]);
+    }
+    for (int64_t c = 0; c < C; ++c) {
+      const int64_t i = p * C + c;
+      out[C + c] = ((drh[c] * h[i]) * gp[C + c]) * (1.0f - gp[C + c]);
+    }
+  }
+}
+
+// dh = dn f + drh r + dxh[..., Cx:] and dx = dxr[..., :Cx] + dxh[..., :Cx] (Cx may be 0).
+template <int kC>
+void GruStageC(const float* __restrict dn, const float* __restrict g, const float* __restrict dxr,
+               const float* __restrict dxh, float* __restrict dh, float* __restrict dx,
+               int64_t P, int64_t Cc, int64_t Cx) {
+  const int64_t C = kC ? kC : Cc;
+  const int64_t Cr = Cx + C;
+  for (int64_t p = 0; p < P; ++p) {
+    const float* gp = g + p * 2 * C;
+    const float* a = dxr + p * Cr;
+    const float* b = dxh + p * Cr;
+    for (int64_t c = 0; c < C; ++c) {
+      const int64_t i = p * C + c;
+      dh[i] = (dn[i] * gp[c] + a[Cx + c] * gp[C + c]) + b[Cx + c];
+    }
+    for (int64_t c = 0; c < Cx; ++c) dx[p * Cx + c] = a[c] + b[c];
+  }
+}
+
+#pragma GCC pop_options
+
+int64_t Pixels(ffi::Span<const int64_t> d) {
+  int64_t n = 1;
+  for (size_t i = 0; i + 1 < d.size(); ++i) n *= d[i];
+  return n;
+}
+
+ffi::Error GruBackwardA(ffi::Buffer<ffi::F32> dn, ffi::Buffer<ffi::F32> g,
+                        ffi::Buffer<ffi::F32> cand, ffi::ResultBuffer<ffi::F32> dpc) {
+  const auto d = dn.dimensions();
+  const int64_t C = d.back(), P = Pixels(d);
+  if (g.element_count() != 2 * P * C || cand.element_count() != P * C)
+    return ffi::Error::InvalidArgument("dtrack gru stage A: dn, cand (..., C), g (..., 2C)");
+  const auto run = [&](auto stage) {
+    stage(dn.typed_data(), g.typed_data(), cand.typed_data(), dpc->typed_data(), P, C);
+  };
+  if (C == 16) run(GruStageA<16>); else if (C == 8) run(GruStageA<8>); else run(GruStageA<0>);
+  return ffi::Error::Success();
+}
+
+ffi::Error GruBackwardB(ffi::Buffer<ffi::F32> dn, ffi::Buffer<ffi::F32> g,
+                        ffi::Buffer<ffi::F32> h, ffi::Buffer<ffi::F32> cand,
+                        ffi::Buffer<ffi::F32> dxr, ffi::ResultBuffer<ffi::F32> dpg) {
+  const auto d = dn.dimensions();
+  const int64_t C = d.back(), P = Pixels(d), Cr = dxr.dimensions().back();
+  if (g.element_count() != 2 * P * C || h.element_count() != P * C ||
+      cand.element_count() != P * C || Cr < C || dxr.element_count() != P * Cr)
+    return ffi::Error::InvalidArgument(
+        "dtrack gru stage B: dn, h, cand (..., C), g (..., 2C), dxr (..., Cx + C)");
+  const auto run = [&](auto stage) {
+    stage(dn.typed_data(), g.typed_data(), h.typed_data(), cand.typed_data(), dxr.typed_data(),
+          dpg->typed_data(), P, C, Cr - C);
+  };
+  if (C == 16) run(GruStageB<16>); else if (C == 8) run(GruStageB<8>); else run(GruStageB<0>);
+  return ffi::Error::Success();
+}
+
+ffi::Error GruBackwardC(ffi::Buffer<ffi::F32> dn, ffi::Buffer<ffi::F32> g,
+                        ffi::Buffer<ffi::F32> dxr, ffi::Buffer<ffi::F32> dxh,
+                        ffi::ResultBuffer<ffi::F32> dh, ffi::ResultBuffer<ffi::F32> dx) {
+  const auto d = dn.dimensions();
+  const int64_t C = d.back(), P = Pixels(d), Cr = dxr.dimensions().back();
+  if (g.element_count() != 2 * P * C || Cr < C || dxr.element_count() != P * Cr ||
+      dxh.element_count() != P * Cr || dx->element_count() != P * (Cr - C))
+    return ffi::Error::InvalidArgument(
+        "dtrack gru stage C: dn (..., C), g (..., 2C), dxr and dxh (..., Cx + C)");
+  const auto run = [&](auto stage) {
+    stage(dn.typed_data(), g.typed_data(), dxr.typed_data(), dxh.typed_data(), dh->typed_data(),
+          dx->typed_data(), P, C, Cr - C);
+  };
+  if (C == 16) run(GruStageC<16>); else if (C == 8) run(GruStageC<8>); else run(GruStageC<0>);
+  return ffi::Error::Success();
+}
+
+// ---- the GRU cell's forward elementwise stages: g = sigmoid(pre_g + b_g), r h; then
+// cand = tanh(pre_c + b_c), h' = f h + (1 - f) cand. The bias repeats with the period of its
+// own size (one per map, per pixel, or one for every element).
+inline __m512 Exp(__m512 x) {  // Cephes expf: range reduction by ln 2, degree-5 polynomial
+  x = _mm512_max_ps(_mm512_min_ps(x, _mm512_set1_ps(88.37626f)), _mm512_set1_ps(-87.33654f));
+  const __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504088896341f)),
+                                        _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693359375f), x);
+  r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.12194440e-4f), r);
+  __m512 p = _mm512_set1_ps(1.9875691500E-4f);
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.3981999507E-3f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(8.3334519073E-3f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(4.1665795894E-2f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.6666665459E-1f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(5.0000001201E-1f));
+  p = _mm512_fmadd_ps(p, _mm512_mul_ps(r, r), _mm512_add_ps(r, _mm512_set1_ps(1.0f)));
+  return _mm512_scalef_ps(p, n);
+}
+
+inline __m512 Sigmoid(__m512 x) {
+  const __m512 one = _mm512_set1_ps(1.0f);
+  return _mm512_div_ps(one, _mm512_add_ps(one, Exp(_mm512_sub_ps(_mm512_setzero_ps(), x))));
+}
+
+inline __m512 Tanh(__m512 x) {  // Cephes tanhf: odd polynomial below 0.625, else via exp(2|x|)
+  const __m512 a = _mm512_abs_ps(x), z = _mm512_mul_ps(x, x);
+  __m512 p = _mm512_set1_ps(-5.70498872745E-3f);
+  p = _mm512_fmadd_ps(p, z, _mm512_set1_ps(2.06390887954E-2f));
+  p = _mm512_fmadd_ps(p, z, _mm512_set1_ps(-5.37397155531E-2f));
+  p = _mm512_fmadd_ps(p, z, _mm512_set1_ps(1.33314422036E-1f));
+  p = _mm512_fmadd_ps(p, z, _mm512_set1_ps(-3.33332819422E-1f));
+  const __m512 small = _mm512_fmadd_ps(_mm512_mul_ps(p, z), x, x);
+  const __m512 e = Exp(_mm512_add_ps(a, a));
+  __m512 big = _mm512_sub_ps(_mm512_set1_ps(1.0f),
+                             _mm512_div_ps(_mm512_set1_ps(2.0f), _mm512_add_ps(e, _mm512_set1_ps(1.0f))));
+  big = _mm512_castsi512_ps(_mm512_or_si512(  // the sign of x
+      _mm512_castps_si512(big),
+      _mm512_and_si512(_mm512_castps_si512(x), _mm512_set1_epi32(0x80000000))));
+  return _mm512_mask_blend_ps(_mm512_cmp_ps_mask(a, _mm512_set1_ps(0.625f), _CMP_LT_OQ), big, small);
+}
+
+// Applies fn to n floats in 16-lane vectors, the last one masked.
+template <typename F>
+inline void Lanes(int64_t n, const F& fn) {
+  for (int64_t c = 0; c < n; c += 16) {
+    const __mmask16 m = n - c >= 16 ? 0xFFFF : static_cast<__mmask16>((1u << (n - c)) - 1);
+    fn(c, m);
+  }
+}
+
+ffi::Error GruForwardGates(ffi::Buffer<ffi::F32> pre, ffi::Buffer<ffi::F32> bias,
+                           ffi::Buffer<ffi::F32> h, ffi::ResultBuffer<ffi::F32> g,
+                           ffi::ResultBuffer<ffi::F32> rh) {
+  const int64_t C = h.dimensions().back(), P = Pixels(h.dimensions());
+  const int64_t period = bias.element_count();
+  if (pre.element_count() != 2 * P * C || period < 2 * C || period % (2 * C) != 0 ||
+      (2 * P * C) % period != 0)
+    return ffi::Error::InvalidArgument(
+        "dtrack gru gates: pre (..., 2C), h (..., C), bias a whole number of pixels of 2C");
+  const float* b = bias.typed_data();
+  const int64_t bp = period / (2 * C);
+  for (int64_t p = 0; p < P; ++p) {
+    const float* x = pre.typed_data() + p * 2 * C;
+    const float* bb = b + (p % bp) * 2 * C;
+    float* gp = g->typed_data() + p * 2 * C;
+    Lanes(2 * C, [&](int64_t c, __mmask16 m) {
+      const __m512 v = _mm512_add_ps(_mm512_maskz_loadu_ps(m, x + c), _mm512_maskz_loadu_ps(m, bb + c));
+      _mm512_mask_storeu_ps(gp + c, m, Sigmoid(v));
+    });
+    const float* hp = h.typed_data() + p * C;
+    float* out = rh->typed_data() + p * C;
+    Lanes(C, [&](int64_t c, __mmask16 m) {
+      _mm512_mask_storeu_ps(out + c, m, _mm512_mul_ps(_mm512_maskz_loadu_ps(m, gp + C + c),
+                                                      _mm512_maskz_loadu_ps(m, hp + c)));
+    });
+  }
+  return ffi::Error::Success();
+}
+
+ffi::Error GruForwardCand(ffi::Buffer<ffi::F32> pre, ffi::Buffer<ffi::F32> bias,
+                          ffi::Buffer<ffi::F32> g, ffi::Buffer<ffi::F32> h,
+                          ffi::ResultBuffer<ffi::F32> hn, ffi::ResultBuffer<ffi::F32> cand) {
+  const int64_t C = h.dimensions().back(), P = Pixels(h.dimensions());
+  const int64_t period = bias.element_count();
+  if (pre.element_count() != P * C || g.element_count() != 2 * P * C || period < C ||
+      period % C != 0 || (P * C) % period != 0)
+    return ffi::Error::InvalidArgument(
+        "dtrack gru candidate: pre, h (..., C), g (..., 2C), bias a whole number of pixels of C");
+  const float* b = bias.typed_data();
+  const int64_t bp = period / C;
+  const __m512 one = _mm512_set1_ps(1.0f);
+  for (int64_t p = 0; p < P; ++p) {
+    const float* x = pre.typed_data() + p * C;
+    const float* bb = b + (p % bp) * C;
+    const float* f = g.typed_data() + p * 2 * C;
+    const float* hp = h.typed_data() + p * C;
+    float* cp = cand->typed_data() + p * C;
+    float* op = hn->typed_data() + p * C;
+    Lanes(C, [&](int64_t c, __mmask16 m) {
+      const __m512 t = Tanh(_mm512_add_ps(_mm512_maskz_loadu_ps(m, x + c),
+                                          _mm512_maskz_loadu_ps(m, bb + c)));
+      const __m512 fv = _mm512_maskz_loadu_ps(m, f + c);
+      _mm512_mask_storeu_ps(cp + c, m, t);
+      _mm512_mask_storeu_ps(op + c, m, _mm512_add_ps(_mm512_mul_ps(fv, _mm512_maskz_loadu_ps(m, hp + c)),
+                                                     _mm512_mul_ps(_mm512_sub_ps(one, fv), t)));
+    });
+  }
+  return ffi::Error::Success();
+}
+
 }  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DtrackGruForwardGates, GruForwardGates,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DtrackGruForwardCand, GruForwardCand,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DtrackGruBackwardA, GruBackwardA,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DtrackGruBackwardB, GruBackwardB,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(DtrackGruBackwardC, GruBackwardC,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(DtrackConvSame, ConvSame,
                               ffi::Ffi::Bind()
