@@ -612,34 +612,10 @@ def _vs_row(times: dict, infos: dict) -> dict:
                 "dtrack_step_spread": max(steps["dtrack"]) / min(steps["dtrack"]),
                 "keep_freed_memory_speedup": paired_ratio(steps["dtrack_glibc_default"],
                                                           steps["dtrack"])})
-    if "jax_native" in infos:
-        nt = infos["jax_native"]
-        row.update({"native_gain": paired_ratio(steps["dtrack"], steps["dtrack_native"]),
-                    "native_forward_gain": paired_ratio(steps["dtrack_forward"],
-                                                        steps["dtrack_native_forward"]),
-                    "native_compile_s": nt["compile_s"], "native_loss": nt["loss"],
-                    "native_loss_rel_diff": abs(nt["loss"] - jx["loss"]) / abs(jx["loss"])})
-        if "torch" in infos:
-            row["native_speedup"] = paired_ratio(steps["torch"], steps["dtrack_native"])
-            row["native_forward_speedup"] = paired_ratio(steps["torch_forward"],
-                                                         steps["dtrack_native_forward"])
-        if "compiled" in steps:
-            row["native_speedup_vs_compiled"] = paired_ratio(steps["compiled"],
-                                                             steps["dtrack_native"])
-    if "jax_fused" in infos:
-        fu = infos["jax_fused"]
-        row.update({"fused_gain": paired_ratio(steps["dtrack_native"], steps["dtrack_fused"]),
-                    "fused_forward_gain": paired_ratio(steps["dtrack_native_forward"],
-                                                       steps["dtrack_fused_forward"]),
-                    "fused_compile_s": fu["compile_s"], "fused_loss": fu["loss"],
-                    "fused_loss_rel_diff": abs(fu["loss"] - jx["loss"]) / abs(jx["loss"])})
-        if "torch" in infos:
-            row["fused_speedup"] = paired_ratio(steps["torch"], steps["dtrack_fused"])
-            row["fused_forward_speedup"] = paired_ratio(steps["torch_forward"],
-                                                        steps["dtrack_fused_forward"])
-        if "compiled" in steps:
-            row["fused_speedup_vs_compiled"] = paired_ratio(steps["compiled"],
-                                                            steps["dtrack_fused"])
+    # dtrack with the native kernels against dtrack on XLA's, the fused cell against those
+    for variant, reference in (("native", "dtrack"), ("fused", "dtrack_native")):
+        if f"jax_{variant}" in infos:
+            row.update(_variant_columns(variant, reference, steps, infos))
     if "torch" in infos:
         tc = infos["torch"]
         row["speedup"] = paired_ratio(steps["torch"], steps["dtrack"])
@@ -657,6 +633,24 @@ def _vs_row(times: dict, infos: dict) -> dict:
         row.update({"torch_params": tc["params"], "torch_loss": tc["loss"],
                     "loss_rel_diff": abs(tc["loss"] - jx["loss"]) / abs(jx["loss"])})
     return row
+
+
+def _variant_columns(variant: str, reference: str, steps: dict, infos: dict) -> dict:
+    """Columns `<variant>_*` of worker `jax_<variant>` (commands `dtrack_<variant>[_forward]`):
+    its gain over `reference`, speedups over torch eager and compiled, compile time and loss."""
+    info, jx, name = infos[f"jax_{variant}"], infos["jax"], f"dtrack_{variant}"
+    out = {f"{variant}_gain": paired_ratio(steps[reference], steps[name]),
+           f"{variant}_forward_gain": paired_ratio(steps[f"{reference}_forward"],
+                                                   steps[f"{name}_forward"]),
+           f"{variant}_compile_s": info["compile_s"], f"{variant}_loss": info["loss"],
+           f"{variant}_loss_rel_diff": abs(info["loss"] - jx["loss"]) / abs(jx["loss"])}
+    if "torch" in infos:
+        out[f"{variant}_speedup"] = paired_ratio(steps["torch"], steps[name])
+        out[f"{variant}_forward_speedup"] = paired_ratio(steps["torch_forward"],
+                                                         steps[f"{name}_forward"])
+    if "compiled" in steps:
+        out[f"{variant}_speedup_vs_compiled"] = paired_ratio(steps["compiled"], steps[name])
+    return out
 
 
 def _floor_row(tcfg, batch: int, seq_len: int, times: dict, rates: dict) -> dict:

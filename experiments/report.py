@@ -571,32 +571,25 @@ def benchmark_vs_pytorch() -> str:
                      "PyTorch eager", "torch.compile",
                      "speedup vs eager", "speedup vs compiled", "fraction of the FLOP floor",
                      "dtrack, glibc's default", "gain from kept memory"], rows)
-        native = [[name, seconds(r.get("dtrack_native_s")), num(r.get("native_gain"), 2) + "x",
-                   num(r.get("native_speedup"), 2) + "x",
-                   num(r.get("native_speedup_vs_compiled"), 2) + "x",
-                   num(get(floor, name, "native_fraction"), 2),
-                   "-" if r.get("native_loss_rel_diff") is None
-                   else f"{r['native_loss_rel_diff']:.0e}"]
-                  for name, r in vs.items() if isinstance(r, dict) and "dtrack_native_s" in r]
-        if native:
-            out += ("\n\nWith the native kernels (dtrack's default where they build; "
-                    "`DTRACK_NATIVE_CONV=1`), in the same run:\n\n" + table(
-                        ["row", "dtrack, native kernels", "gain over XLA's kernels",
-                         "speedup vs eager", "speedup vs compiled", "fraction of the FLOP floor",
-                         "loss, relative difference"], native))
-        fused = [[name, seconds(r.get("dtrack_fused_s")), num(r.get("fused_gain"), 2) + "x",
-                  num(r.get("fused_speedup"), 2) + "x",
-                  num(r.get("fused_speedup_vs_compiled"), 2) + "x",
-                  num(get(floor, name, "fused_fraction"), 2),
-                  "-" if r.get("fused_loss_rel_diff") is None
-                  else f"{r['fused_loss_rel_diff']:.0e}"]
-                 for name, r in vs.items() if isinstance(r, dict) and "dtrack_fused_s" in r]
-        if fused:
-            out += ("\n\nWith the fused cell (opt-in, `DTRACK_FUSED_CELL=1`; "
-                    "[below](#the-fused-cell)), in the same run:\n\n" + table(
-                        ["row", "dtrack, fused cell", "gain over the native kernels",
-                         "speedup vs eager", "speedup vs compiled", "fraction of the FLOP floor",
-                         "loss, relative difference"], fused))
+        for variant, intro, columns in (
+                ("native", "With the native kernels (dtrack's default where they build; "
+                 "`DTRACK_NATIVE_CONV=1`), in the same run:",
+                 ["dtrack, native kernels", "gain over XLA's kernels"]),
+                ("fused", "With the fused cell (opt-in, `DTRACK_FUSED_CELL=1`; "
+                 "[below](#the-fused-cell)), in the same run:",
+                 ["dtrack, fused cell", "gain over the native kernels"])):
+            rows = [[name, seconds(r.get(f"dtrack_{variant}_s")),
+                     num(r.get(f"{variant}_gain"), 2) + "x",
+                     num(r.get(f"{variant}_speedup"), 2) + "x",
+                     num(r.get(f"{variant}_speedup_vs_compiled"), 2) + "x",
+                     num(get(floor, name, f"{variant}_fraction"), 2),
+                     "-" if r.get(f"{variant}_loss_rel_diff") is None
+                     else f"{r[f'{variant}_loss_rel_diff']:.0e}"]
+                    for name, r in vs.items() if isinstance(r, dict) and f"dtrack_{variant}_s" in r]
+            if rows:
+                out += "\n\n" + intro + "\n\n" + table(
+                    ["row", *columns, "speedup vs eager", "speedup vs compiled",
+                     "fraction of the FLOP floor", "loss, relative difference"], rows)
         return out
 
     return block(load("benchmark_tracking"), path, body,

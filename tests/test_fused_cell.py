@@ -3,8 +3,6 @@ jax.numpy arithmetic they replace, and the fused update's values and gradients a
 default update's, for the cells the thesis uses (8, 9 and 16 maps; per-map, per-pixel and
 layout-conditioned biases; an observation that is not differentiated). Skipped where the native
 kernels are unavailable."""
-import warnings
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -13,11 +11,8 @@ import pytest
 from dtrack import cell, conv, native
 from dtrack import filter as dt
 from dtrack.configs import LayerSpec, build, with_features
-
-with warnings.catch_warnings():
-    warnings.simplefilter("ignore", RuntimeWarning)
-    AVAILABLE = native.available()
-pytestmark = pytest.mark.skipif(not AVAILABLE, reason="native kernels unavailable here")
+pytestmark = pytest.mark.skipif(not native.available(quiet=True),
+                                reason="native kernels unavailable here")
 
 
 def rel(a, b):
