@@ -694,6 +694,14 @@ def performance_summary() -> str:
                          f"{num(r1.get('native_speedup'), 2)}x / {num(r4.get('native_speedup'), 2)}x",
                          f"{num(r1.get('native_speedup_vs_compiled'), 2)}x / "
                          f"{num(r4.get('native_speedup_vs_compiled'), 2)}x"])
+            if "dtrack_fused_s" in r1:  # opt-in
+                rows.append(["same, fused cell (opt-in, `DTRACK_FUSED_CELL=1`)",
+                             f"{seconds(r1.get('dtrack_fused_s'))} / "
+                             f"{seconds(r4.get('dtrack_fused_s'))}",
+                             f"{num(r1.get('fused_speedup'), 2)}x / "
+                             f"{num(r4.get('fused_speedup'), 2)}x",
+                             f"{num(r1.get('fused_speedup_vs_compiled'), 2)}x / "
+                             f"{num(r4.get('fused_speedup_vs_compiled'), 2)}x"])
             rows.append(["same, XLA's kernels (`DTRACK_NATIVE_CONV=0`)", *xla])
         else:
             rows.append([label, *xla])
