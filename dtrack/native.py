@@ -15,7 +15,8 @@ or no Linux x86-64, `available()` is False and `dtrack.conv` keeps XLA's convolu
 only where the kernels were asked for with `DTRACK_NATIVE_CONV=1`); a failed build always
 warns. `DTRACK_NATIVE_CONV=0` keeps XLA's kernels for a process, `dtrack.conv.native_kernels()`
 switches for what is traced inside it. The kernels sum in another order than XLA's, so results
-agree with XLA's to float rounding only.
+agree with XLA's to float rounding only. The file also holds the elementwise stages of the fused
+GRU cell (`gru_*`; `dtrack.conv.fused_cell`).
 """
 from __future__ import annotations
 
@@ -51,6 +52,8 @@ TARGET = "dtrack_conv_same"
 GRADIENT_TARGET = "dtrack_conv_weight_gradient"
 ONE_MAP_TARGET = "dtrack_conv_one_map"
 ONE_MAP_GRADIENT_TARGET = "dtrack_conv_one_map_weight_gradient"
+_GRU_STAGES = (("forward_gates", "ForwardGates"), ("forward_cand", "ForwardCand"),
+               ("backward_a", "BackwardA"), ("backward_b", "BackwardB"), ("backward_c", "BackwardC"))
 _SOURCE = pathlib.Path(__file__).with_name("_native") / "conv.cc"
 _STATE: dict = {}
 
@@ -121,11 +124,8 @@ def available(quiet: bool = False) -> bool:
                 for target, symbol in ((GRADIENT_TARGET, lib.DtrackConvWeightGradient),
                                        (ONE_MAP_TARGET, lib.DtrackConvOneMap),
                                        (ONE_MAP_GRADIENT_TARGET, lib.DtrackConvOneMapGradient),
-                                       ("dtrack_gru_forward_gates", lib.DtrackGruForwardGates),
-                                       ("dtrack_gru_forward_cand", lib.DtrackGruForwardCand),
-                                       ("dtrack_gru_backward_a", lib.DtrackGruBackwardA),
-                                       ("dtrack_gru_backward_b", lib.DtrackGruBackwardB),
-                                       ("dtrack_gru_backward_c", lib.DtrackGruBackwardC)):
+                                       *((f"dtrack_gru_{s}", getattr(lib, f"DtrackGru{n}"))
+                                         for s, n in _GRU_STAGES)):
                     jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(symbol),
                                                 platform="cpu")
                 _STATE["ok"] = True
@@ -150,7 +150,8 @@ def supports(x_shape, w_shape, dtype, wide: bool = False) -> bool:
     ci, co = w_shape[2], w_shape[3]
     if wide and co <= MAX_WIDE_FEATURES and ci == MAX_WIDE_FEATURES:
         return jnp.dtype(dtype) == jnp.float32
-    return (jnp.dtype(dtype) == jnp.float32 and co <= (MAX_WIDE_FEATURES if wide else MAX_FEATURES)
+    most = MAX_WIDE_FEATURES if wide else MAX_FEATURES
+    return (jnp.dtype(dtype) == jnp.float32 and co <= most
             and (ci <= MAX_FEATURES or (ci <= MAX_INPUT_FEATURES and ci % 8 != 0)))
 
 
@@ -182,9 +183,9 @@ def conv_same(x, w: jax.Array, dilation: int) -> jax.Array:
     (dtrack.conv's custom VJP provides it)."""
     shape, dtype = _joined(x)
     if not supports(shape, w.shape, dtype, wide=True) or shape[-1] != w.shape[2]:
-        raise ValueError(f"dtrack.native.conv_same: needs float32, at most {MAX_WIDE_FEATURES} maps "
-                         f"out and a number of maps in that `supports` takes, got x {shape} "
-                         f"{dtype}, w {w.shape}")
+        raise ValueError(f"dtrack.native.conv_same: needs float32, at most {MAX_WIDE_FEATURES} "
+                         f"maps out and a number of maps in that `supports(..., wide=True)` "
+                         f"takes, got x {shape} {dtype}, w {w.shape}")
     return _per_shard(_conv_same_split, _conv_same, (*_two_parts(x), w.astype(jnp.float32)),
                       dilation)
 
@@ -263,40 +264,50 @@ def _one_map_gradient(k, dilation, x, g):
     return call(x, g, k=np.int64(k), dilation=np.int64(dilation))
 
 
-def _sds(shape):
-    return jax.ShapeDtypeStruct(shape, jnp.float32)
+# ----------------------------------------------------------------------------- fused GRU cell
+# The elementwise stages of dtrack.cell's fused update (dtrack.conv.fused_cell): g = [f, r] has
+# 2C maps, the others C; dxr and dxh, the input gradients of the candidate's and the gates'
+# convolutions, have C_x + C maps (C_x = 0 where the input is not differentiated).
+def _stage(target: str, out_shapes: tuple, *arrays: jax.Array, bias: jax.Array | None = None):
+    """The custom call `dtrack_<target>` of `arrays` (and `bias`, second), after checking that
+    they are float32 and share their leading dims (..., H, W)."""
+    if any(a.dtype != jnp.float32 or a.shape[:-1] != arrays[0].shape[:-1] for a in arrays) or (
+            bias is not None and bias.dtype != jnp.float32):
+        raise ValueError(f"dtrack.native.{target}: needs float32 arrays sharing (..., H, W), got "
+                         f"{[(a.shape, str(a.dtype)) for a in arrays]}"
+                         + ("" if bias is None else f" and bias {bias.shape} {bias.dtype}"))
+    args = arrays if bias is None else (arrays[0], bias, *arrays[1:])
+    outs = tuple(jax.ShapeDtypeStruct(o, jnp.float32) for o in out_shapes)
+    return jax.ffi.ffi_call(f"dtrack_{target}", outs if len(outs) > 1 else outs[0],
+                            vmap_method="sequential")(*args)
 
 
 def gru_forward_gates(pre, bias, h):
-    """`(g, r h)` with g = sigmoid(pre + bias) = [f, r]; bias `(2C,)`, `(H, W, 2C)` or pre's shape."""
-    return jax.ffi.ffi_call("dtrack_gru_forward_gates", (_sds(pre.shape), _sds(h.shape)),
-                            vmap_method="sequential")(pre, bias, h)
+    """`(g, r h)` with g = sigmoid(pre + bias) = [f, r]; `bias` repeats with its own size:
+    `(2C,)`, `(H, W, 2C)` or pre's shape."""
+    return _stage("gru_forward_gates", (pre.shape, h.shape), pre, h, bias=bias)
 
 
 def gru_forward_cand(pre, bias, g, h):
-    """`(h', cand)` with cand = tanh(pre + bias), h' = f h + (1 - f) cand."""
-    return jax.ffi.ffi_call("dtrack_gru_forward_cand", (_sds(h.shape), _sds(h.shape)),
-                            vmap_method="sequential")(pre, bias, g, h)
+    """`(h', cand)` with cand = tanh(pre + bias) and h' = f h + (1 - f) cand."""
+    return _stage("gru_forward_cand", (h.shape, h.shape), pre, g, h, bias=bias)
 
 
 def gru_backward_a(dn, g, cand):
-    """`dn (1 - f) (1 - cand^2)`, g = [f, r]: the GRU candidate's pre-activation cotangent."""
-    return jax.ffi.ffi_call("dtrack_gru_backward_a", _sds(dn.shape),
-                            vmap_method="sequential")(dn, g, cand)
+    """`dn (1 - f) (1 - cand^2)`: the candidate's pre-activation cotangent (dn that of h')."""
+    return _stage("gru_backward_a", (dn.shape,), dn, g, cand)
 
 
 def gru_backward_b(dn, g, h, cand, dxr):
-    """`[dn (h - cand), drh h] g (1 - g)` with drh = dxr[..., -C:]: the gates' cotangent."""
-    return jax.ffi.ffi_call("dtrack_gru_backward_b", _sds(g.shape),
-                            vmap_method="sequential")(dn, g, h, cand, dxr)
+    """`[dn (h - cand), drh h] g (1 - g)` with drh = dxr[..., C_x:]: the gates' cotangent."""
+    return _stage("gru_backward_b", (g.shape,), dn, g, h, cand, dxr)
 
 
 def gru_backward_c(dn, g, dxr, dxh):
-    """`(dn f + drh r + dxh[..., -C:], dxr[..., :-C] + dxh[..., :-C])`: (dh, dx)."""
+    """`(dh, dx)`: dh = dn f + drh r + dxh[..., C_x:], dx = dxr[..., :C_x] + dxh[..., :C_x]."""
     c = dn.shape[-1]
-    return jax.ffi.ffi_call("dtrack_gru_backward_c",
-                            (_sds(dn.shape), _sds(dxr.shape[:-1] + (dxr.shape[-1] - c,))),
-                            vmap_method="sequential")(dn, g, dxr, dxh)
+    return _stage("gru_backward_c", (dn.shape, dxr.shape[:-1] + (dxr.shape[-1] - c,)),
+                  dn, g, dxr, dxh)
 
 
 # ----------------------------------------------------------------------------- several devices

@@ -69,6 +69,14 @@ def test_the_stage_kernels_compute_the_cells_arithmetic(c, cx, bias):
     assert dx.shape == shape + (cx,) and rel(dx, dxr[..., :cx] + dxh[..., :cx]) < 1e-6
 
 
+def test_the_stages_name_what_is_wrong_with_their_inputs():
+    h = jnp.zeros((1, 4, 4, 8))
+    with pytest.raises(ValueError, match="gru_backward_a: needs float32 arrays sharing"):
+        native.gru_backward_a(h, jnp.zeros((1, 4, 5, 16)), h)
+    with pytest.raises(ValueError, match="gru_forward_gates: .* and bias"):
+        native.gru_forward_gates(jnp.zeros((1, 4, 4, 16)), jnp.zeros(16, jnp.int32), h)
+
+
 @pytest.mark.parametrize("c,cx,pixel_bias,layout,dilation", [
     (8, 2, False, False, 1), (16, 16, True, False, 2), (9, 9, False, True, 1)])
 def test_the_fused_update_has_the_default_updates_values_and_gradients(

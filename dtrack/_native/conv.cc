@@ -5,10 +5,12 @@
 // hands to Eigen's generic kernel at a third to a half of this kernel's rate (see
 // dtrack/native.py and docs/performance.md), and with the fused cell for up to 32 maps out and
 // 32 in. Output row by row in blocks of XB pixels, each pixel's output maps in registers (one
-// or two 16-lane vectors), every tap and input map broadcast and multiplied into all of them. For at most 8 output maps, lanes 2*co + p hold input map
-// 2c + p, so that the 16 lanes stay busy; the two halves are summed at the end. The forward
-// and weight-gradient kernels read their input as two arrays concatenated along the maps (a
-// cell's [x, h]), copied into the padded rows that the kernels read anyway.
+// or two 16-lane vectors), every tap and input map broadcast and multiplied into all of them.
+// For at most 8 output maps, lanes 2*co + p hold input map 2c + p, so that the 16 lanes stay
+// busy; the two halves are summed at the end. The forward and weight-gradient kernels read
+// their input as two arrays concatenated along the maps (a cell's [x, h]), copied into the
+// padded rows that the kernels read anyway. At the end of the file, the fused GRU cell's
+// elementwise stages (dtrack.cell), forward and backward.
 #include <immintrin.h>
 
 #include <algorithm>
