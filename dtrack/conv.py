@@ -207,12 +207,20 @@ def conv2d(x: jax.Array | tuple[jax.Array, ...], w: jax.Array, dilation: int = 1
 _CUSTOM = [True]  # read at trace time by conv2d and conv2d_one_map
 
 
+def _switch_from_env(variable: str, value: str | None, default: bool) -> bool:
+    """An on/off environment switch: "1" on, "0" off, unset or empty `default`; anything else
+    is an error naming `variable`."""
+    if value in (None, ""):
+        return default
+    if value in ("0", "1"):
+        return value == "1"
+    raise ValueError(f"{variable} must be 0 or 1 (or unset), got {value!r}")
+
+
 def native_from_env(value: str | None) -> bool:
     """`DTRACK_NATIVE_CONV`: unset, empty or "1" is on (where the kernel builds), "0" off;
     anything else is an error."""
-    if value in (None, "", "0", "1"):
-        return value != "0"
-    raise ValueError(f"DTRACK_NATIVE_CONV must be 0 or 1 (or unset), got {value!r}")
+    return _switch_from_env("DTRACK_NATIVE_CONV", value, True)
 
 
 # read at trace time by _forward, weight_gradient and _one_map: [on, asked for explicitly]
@@ -222,9 +230,7 @@ _NATIVE = [native_from_env(os.environ.get("DTRACK_NATIVE_CONV")),
 
 def fused_from_env(value: str | None) -> bool:
     """`DTRACK_FUSED_CELL`: "1" on, unset, empty or "0" off; anything else is an error."""
-    if value in (None, "", "0", "1"):
-        return value == "1"
-    raise ValueError(f"DTRACK_FUSED_CELL must be 0 or 1 (or unset), got {value!r}")
+    return _switch_from_env("DTRACK_FUSED_CELL", value, False)
 
 
 _FUSED = [fused_from_env(os.environ.get("DTRACK_FUSED_CELL"))]  # read at trace time
@@ -239,9 +245,10 @@ def fused_cell_applies() -> bool:
 @contextlib.contextmanager
 def fused_cell(enabled: bool = True):
     """Inside this context, GRU updates (but Dynamic Kernels' candidate) trace onto the fused
-    cell: the elementwise stages on `dtrack.native`'s kernels, a hand-written backward pass,
-    and the native forward kernel for up to 32 maps out (the 16-map layers' gates). Needs the
-    native kernels on one device; elsewhere the update stays as it is. Off by default
+    cell: the elementwise stages on `dtrack.native`'s kernels and a hand-written backward pass
+    (on one device with the native kernels; elsewhere the update stays as it is), and every
+    convolution takes the native forward kernel for up to 32 maps out and 32 in (the 16-map
+    layers' gates) wherever the native kernels run. Off by default
     (`DTRACK_FUSED_CELL=1` turns it on for a process): it sums and rounds differently, so its
     values agree with the default path to float rounding, and the committed results were made
     on the default path. Affects what is traced inside it only."""

@@ -108,8 +108,9 @@ def test_the_fused_update_has_the_default_updates_values_and_gradients(
     for name in ("dtrack_gru_forward_gates", "dtrack_gru_forward_cand", "dtrack_gru_backward_a",
                  "dtrack_gru_backward_b", "dtrack_gru_backward_c"):
         assert name in hlo
-    if c == 16:
-        assert "tensor<6x9x11x32xf32>" in hlo and native.TARGET in hlo
+    if c == 16:  # the 32-map gates come out of the native forward kernel (on YNNPACK without)
+        assert any(f"@{native.TARGET}" in line and line.rstrip().endswith(
+            "-> tensor<6x9x11x32xf32>") for line in hlo.splitlines())
     assert abs(float(got[0] - want[0])) < 1e-5 * abs(float(want[0]))
     for a, b in zip(jax.tree.leaves(got[1]), jax.tree.leaves(want[1])):
         assert a.shape == b.shape and rel(a, b) < 2e-5
