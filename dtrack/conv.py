@@ -229,8 +229,9 @@ _NATIVE = [native_from_env(os.environ.get("DTRACK_NATIVE_CONV")),
 
 
 def fused_from_env(value: str | None) -> bool:
-    """`DTRACK_FUSED_CELL`: "1" on, unset, empty or "0" off; anything else is an error."""
-    return _switch_from_env("DTRACK_FUSED_CELL", value, False)
+    """`DTRACK_FUSED_CELL`: unset, empty or "1" on (where the native kernels run), "0" off;
+    anything else is an error."""
+    return _switch_from_env("DTRACK_FUSED_CELL", value, True)
 
 
 _FUSED = [fused_from_env(os.environ.get("DTRACK_FUSED_CELL"))]  # read at trace time
@@ -248,10 +249,10 @@ def fused_cell(enabled: bool = True):
     cell: the elementwise stages on `dtrack.native`'s kernels and a hand-written backward pass
     (on one device with the native kernels; elsewhere the update stays as it is), and every
     convolution takes the native forward kernel for up to 32 maps out and 32 in (the 16-map
-    layers' gates) wherever the native kernels run. Off by default
-    (`DTRACK_FUSED_CELL=1` turns it on for a process): it sums and rounds differently, so its
-    values agree with the default path to float rounding, and the committed results were made
-    on the default path. Affects what is traced inside it only."""
+    layers' gates) wherever the native kernels run. On by default; `fused_cell(False)` (or
+    `DTRACK_FUSED_CELL=0` for a process) traces the update as plain jax.numpy under autodiff,
+    the reference the fused path is tested against: the two sum and round differently, so
+    they agree to float rounding, not bit for bit. Affects what is traced inside it only."""
     previous = _FUSED[0]
     _FUSED[0] = bool(enabled)
     try:

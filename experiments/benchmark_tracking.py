@@ -27,8 +27,9 @@ experiments.moving_sensor on the 45 x 45 grid:
     do; a third worker times dtrack with glibc's default (column `keep_freed_memory_speedup`;
     `*_page_faults` are the minor page faults of a step). These `dtrack_*` columns, and the
     tables above, are dtrack on XLA's kernels (DTRACK_NATIVE_CONV=0); a fourth worker times
-    dtrack as installed, with its native kernels (`dtrack_native_*`, `native_*`), and a fifth
-    dtrack with the fused cell (`dtrack.conv.fused_cell`, opt-in: `dtrack_fused_*`, `fused_*`);
+    dtrack with its native kernels and the fused cell off (`dtrack_native_*`, `native_*`), and
+    a fifth dtrack as installed, native kernels and fused cell (`dtrack.conv.fused_cell`:
+    `dtrack_fused_*`, `fused_*`);
   * table `flop_floor`: the convolution FLOPs of a training step (3 x the forward's) over the
     best rate of the network's own convolutions run alone on that core, as a fraction of the
     measured dtrack step;
@@ -109,11 +110,12 @@ class Config:
     """Also time torch.compile (minutes of compilation per row on a loaded core)."""
     native: bool = True
     """Also time dtrack with its native kernels (`dtrack.native`, the default where they build;
-    DTRACK_NATIVE_CONV=1), columns `dtrack_native_s` and `native_*`. The `dtrack_*` columns and
+    DTRACK_NATIVE_CONV=1) and the fused cell off (DTRACK_FUSED_CELL=0), columns
+    `dtrack_native_s` and `native_*`. The `dtrack_*` columns and
     the in-process tables are dtrack on XLA's kernels (DTRACK_NATIVE_CONV=0)."""
     fused: bool = True
-    """Also time dtrack with the fused cell (`dtrack.conv.fused_cell`, DTRACK_FUSED_CELL=1; needs
-    the native kernels), columns `dtrack_fused_s` and `fused_*`."""
+    """Also time dtrack with the fused cell (`dtrack.conv.fused_cell`, the default on the native
+    kernels; DTRACK_FUSED_CELL=1), columns `dtrack_fused_s` and `fused_*`."""
     core: int = -1
     """CPU core the one-thread subprocesses are pinned to; -1: the last one this process may use."""
     paper_rows: tuple[str, ...] = ("moving_sensor", "static_intersection", "drive", "recorded")
@@ -498,7 +500,7 @@ class _Worker:
 
 
 _ONE_THREAD = {
-    # dtrack on XLA's kernels; the native worker overrides DTRACK_NATIVE_CONV.
+    # dtrack on XLA's kernels; the native and fused workers override DTRACK_NATIVE_CONV.
     "jax": {"XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen="
                           "false intra_op_parallelism_threads=1").strip(),
             "DTRACK_NATIVE_CONV": "0"},
@@ -557,8 +559,8 @@ def _row_vs_pytorch(cfg: Config, row: str, core: int, with_torch: bool,
         forward = {"dtrack_forward": ("jax", "forward")}
         if with_native:  # dtrack with dtrack.native's kernels, between XLA's and torch
             workers["jax_native"] = _Worker({**spec, "framework": "jax"}, core,
-                                            {**_ONE_THREAD["jax"], "DTRACK_NATIVE_CONV": "1"},
-                                            log)
+                                            {**_ONE_THREAD["jax"], "DTRACK_NATIVE_CONV": "1",
+                                             "DTRACK_FUSED_CELL": "0"}, log)
             train["dtrack_native"] = ("jax_native", "train")
             forward["dtrack_native_forward"] = ("jax_native", "forward")
         if with_fused:  # dtrack with the fused cell, next to the native worker

@@ -572,11 +572,11 @@ def benchmark_vs_pytorch() -> str:
                      "speedup vs eager", "speedup vs compiled", "fraction of the FLOP floor",
                      "dtrack, glibc's default", "gain from kept memory"], rows)
         for variant, intro, columns in (
-                ("native", "With the native kernels (dtrack's default where they build; "
-                 "`DTRACK_NATIVE_CONV=1`), in the same run:",
+                ("native", "With the native kernels (`DTRACK_NATIVE_CONV=1`) and the fused "
+                 "cell off (`DTRACK_FUSED_CELL=0`), in the same run:",
                  ["dtrack, native kernels", "gain over XLA's kernels"]),
-                ("fused", "With the fused cell (opt-in, `DTRACK_FUSED_CELL=1`; "
-                 "[below](#the-fused-cell)), in the same run:",
+                ("fused", "With the native kernels and the fused cell (dtrack's default where "
+                 "the kernels build; [below](#the-fused-cell)), in the same run:",
                  ["dtrack, fused cell", "gain over the native kernels"])):
             rows = [[name, seconds(r.get(f"dtrack_{variant}_s")),
                      num(r.get(f"{variant}_gain"), 2) + "x",
@@ -685,23 +685,21 @@ def performance_summary() -> str:
     for label, key in (("GRU3_VO training step, 45 x 45 (chapter 5)", "gru3vo_45"),
                        ("GRU3DilConvBias_16 training step, 100 x 100 (chapter 4)", "dilbias16_100")):
         r1, r4 = vs.get(key + "_b1") or {}, vs.get(key + "_b4") or {}
-        xla = [f"{seconds(r1.get('dtrack_s'))} / {seconds(r4.get('dtrack_s'))}",
-               f"{num(r1.get('speedup'), 2)}x / {num(r4.get('speedup'), 2)}x",
-               f"{num(r1.get('speedup_vs_compiled'), 2)}x / {num(r4.get('speedup_vs_compiled'), 2)}x"]
-        if "dtrack_native_s" in r1:  # the default where the kernels build, XLA's below it
-            rows.append([label,
-                         f"{seconds(r1.get('dtrack_native_s'))} / {seconds(r4.get('dtrack_native_s'))}",
-                         f"{num(r1.get('native_speedup'), 2)}x / {num(r4.get('native_speedup'), 2)}x",
-                         f"{num(r1.get('native_speedup_vs_compiled'), 2)}x / "
-                         f"{num(r4.get('native_speedup_vs_compiled'), 2)}x"])
-            if "dtrack_fused_s" in r1:  # opt-in
-                rows.append(["same, fused cell (opt-in, `DTRACK_FUSED_CELL=1`)",
-                             f"{seconds(r1.get('dtrack_fused_s'))} / "
-                             f"{seconds(r4.get('dtrack_fused_s'))}",
-                             f"{num(r1.get('fused_speedup'), 2)}x / "
-                             f"{num(r4.get('fused_speedup'), 2)}x",
-                             f"{num(r1.get('fused_speedup_vs_compiled'), 2)}x / "
-                             f"{num(r4.get('fused_speedup_vs_compiled'), 2)}x"])
+
+        def cells(prefix: str) -> list[str]:  # "" (XLA's kernels), "native_" or "fused_"
+            step = f"dtrack_{prefix}s"
+            return [f"{seconds(r1.get(step))} / {seconds(r4.get(step))}",
+                    f"{num(r1.get(prefix + 'speedup'), 2)}x / {num(r4.get(prefix + 'speedup'), 2)}x",
+                    f"{num(r1.get(prefix + 'speedup_vs_compiled'), 2)}x / "
+                    f"{num(r4.get(prefix + 'speedup_vs_compiled'), 2)}x"]
+
+        xla = cells("")
+        if "dtrack_native_s" in r1:  # the default where the kernels build first, XLA's last
+            if "dtrack_fused_s" in r1:
+                rows.append([label, *cells("fused_")])
+                rows.append(["same, fused cell off (`DTRACK_FUSED_CELL=0`)", *cells("native_")])
+            else:
+                rows.append([label, *cells("native_")])
             rows.append(["same, XLA's kernels (`DTRACK_NATIVE_CONV=0`)", *xla])
         else:
             rows.append([label, *xla])

@@ -1,8 +1,8 @@
 """The fused GRU cell (`dtrack.conv.fused_cell`): its elementwise kernels against the
 jax.numpy arithmetic they replace, and the fused update's values and gradients against the
-default update's, for the cells the thesis uses (8, 9 and 16 maps; per-map, per-pixel and
-layout-conditioned biases; an observation that is not differentiated). Skipped where the native
-kernels are unavailable."""
+autodiff update's (`fused_cell(False)`), for the cells the thesis uses (8, 9 and 16 maps;
+per-map, per-pixel and layout-conditioned biases; an observation that is not differentiated).
+Skipped where the native kernels are unavailable."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -39,6 +39,18 @@ def test_sigmoid_and_tanh_of_the_forward_stages_are_accurate_over_the_whole_rang
     assert np.all(np.asarray(cand)[exact_tanh == 0] == 0)
     assert np.max(np.abs(np.asarray(cand)[tiny] / exact_tanh[tiny] - 1.0)) < 1e-6
     np.testing.assert_array_equal(np.asarray(hn), np.asarray(cand))
+
+
+def test_the_forward_stages_keep_nan_and_saturate_at_infinity():
+    """NaN in, NaN out (jax.numpy's sigmoid and tanh), so a NaN observation or parameter shows
+    in the filter's output and loss; +-inf saturate to the limits."""
+    x = jnp.array([jnp.nan, jnp.inf, -jnp.inf, 0.5], jnp.float32).reshape(1, 1, 4, 1)
+    h = jnp.ones_like(x)
+    g, _ = native.gru_forward_gates(jnp.concatenate([x, x], -1), jnp.zeros(2), h)
+    f_zero = jnp.concatenate([jnp.zeros_like(x), jnp.ones_like(x)], -1)
+    _, cand = native.gru_forward_cand(x, jnp.zeros(1), f_zero, h)
+    np.testing.assert_array_equal(np.asarray(g[..., 0]).ravel()[:3], [np.nan, 1.0, 0.0])
+    np.testing.assert_array_equal(np.asarray(cand).ravel()[:3], [np.nan, 1.0, -1.0])
 
 
 @pytest.mark.parametrize("c,cx,bias", [(8, 10, "map"), (16, 16, "pixel"), (9, 3, "full")])
@@ -79,10 +91,10 @@ def test_the_stages_name_what_is_wrong_with_their_inputs():
 
 @pytest.mark.parametrize("c,cx,pixel_bias,layout,dilation", [
     (8, 2, False, False, 1), (16, 16, True, False, 2), (9, 9, False, True, 1)])
-def test_the_fused_update_has_the_default_updates_values_and_gradients(
+def test_the_fused_update_has_the_autodiff_updates_values_and_gradients(
         c, cx, pixel_bias, layout, dilation):
     """One GRU step, two leading batch dims: h' and the gradients of a loss of it with respect
-    to every parameter, the state, the input and the layout biases agree with the default
+    to every parameter, the state, the input and the layout biases agree with the autodiff
     path's to float rounding, and the fused path is what was traced (its kernels in the HLO,
     the 16-map layer's 32-map gates on the native forward kernel)."""
     spec = LayerSpec("gru", c, 3, dilation)
@@ -99,8 +111,8 @@ def test_the_fused_update_has_the_default_updates_values_and_gradients(
     def loss(p, h, x, ctx):
         return jnp.sum(jnp.sin(3.0 * cell.gru_step(p, h, x, spec, ctx)))
 
-    grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2, 3)))
-    want = grad(params, h, x, ctx)
+    with conv.fused_cell(False):
+        want = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2, 3)))(params, h, x, ctx)
     with conv.fused_cell():
         fused = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2, 3)))
         got = fused(params, h, x, ctx)
@@ -116,7 +128,7 @@ def test_the_fused_update_has_the_default_updates_values_and_gradients(
         assert a.shape == b.shape and rel(a, b) < 2e-5
 
 
-def test_the_filters_sequence_loss_and_gradient_agree_with_the_default_path():
+def test_the_filters_sequence_loss_and_gradient_agree_with_the_autodiff_path():
     """The sequence loss of GRU3_VO (warp, 8 maps) and of the dilated per-pixel-bias model (16
     maps), 6 frames, 3 of them blanked, and their gradients: with the fused cell as without it,
     to float rounding. The observation's cotangent is never formed: no input-gradient
@@ -131,7 +143,8 @@ def test_the_filters_sequence_loss_and_gradient_agree_with_the_default_path():
                  "shown": np.array([True] * 3 + [False] * 3)}
         batch = jax.tree.map(jnp.asarray, batch)
         fn = lambda p: dt.sequence_loss(tcfg, p, batch)[0]  # noqa: E731
-        want = jax.jit(jax.value_and_grad(fn))(params)
+        with conv.fused_cell(False):
+            want = jax.jit(jax.value_and_grad(fn))(params)
         with conv.fused_cell():
             step = jax.jit(jax.value_and_grad(fn))
             got = step(params)

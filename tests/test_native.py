@@ -320,7 +320,7 @@ def test_two_devices_run_the_kernels_on_their_own_share_of_the_batch():
 def test_the_environment_switch_takes_0_or_1_and_names_itself_otherwise():
     assert conv.native_from_env(None) is True and conv.native_from_env("") is True
     assert conv.native_from_env("0") is False and conv.native_from_env("1") is True
-    assert conv.fused_from_env(None) is False and conv.fused_from_env("") is False
+    assert conv.fused_from_env(None) is True and conv.fused_from_env("") is True
     assert conv.fused_from_env("0") is False and conv.fused_from_env("1") is True
     with pytest.raises(ValueError, match="DTRACK_FUSED_CELL must be 0 or 1"):
         conv.fused_from_env("on")

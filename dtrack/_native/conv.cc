@@ -763,9 +763,16 @@ ffi::Error GruBackwardC(ffi::Buffer<ffi::F32> dn, ffi::Buffer<ffi::F32> g,
 
 // ---- the GRU cell's forward elementwise stages: g = sigmoid(pre_g + b_g), r h; then
 // cand = tanh(pre_c + b_c), h' = f h + (1 - f) cand. The bias repeats with the period of its
-// own size (one per map, per pixel, or one for every element).
+// own size (one per map, per pixel, or one for every element). No contraction into FMAs here
+// either: the FMAs are the explicit ones, so the bits follow from the source as written and
+// not from how the compiler pairs a multiply with an add.
+#pragma GCC push_options
+#pragma GCC optimize("fp-contract=off")
+
 inline __m512 Exp(__m512 x) {  // Cephes expf: range reduction by ln 2, degree-5 polynomial
-  x = _mm512_max_ps(_mm512_min_ps(x, _mm512_set1_ps(88.37626f)), _mm512_set1_ps(-87.33654f));
+  // Clamped with x as the second operand: min and max return that one where either is NaN, so
+  // a NaN stays NaN (through sigmoid and tanh too), as in jax.numpy.
+  x = _mm512_max_ps(_mm512_set1_ps(-87.33654f), _mm512_min_ps(_mm512_set1_ps(88.37626f), x));
   const __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504088896341f)),
                                         _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
   __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693359375f), x);
@@ -870,6 +877,7 @@ ffi::Error GruForwardCand(ffi::Buffer<ffi::F32> pre, ffi::Buffer<ffi::F32> bias,
   }
   return ffi::Error::Success();
 }
+#pragma GCC pop_options
 
 }  // namespace
 
