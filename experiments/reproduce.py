@@ -27,13 +27,21 @@ import tempfile
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
+MACHINE_WORDS = ("s", "ms", "mb", "wall", "seconds", "timing", "timings", "speedup", "speedups",
+                 "ratio", "fraction", "compile", "compiled", "spread", "faults", "cpu",
+                 "breakdown", "gflops", "peak")
+"""Words of a metric's name that mark a measurement of the machine (times, speeds, memory, their
+ratios), matched as whole words of the path split at `/` and `_` (`train_wall_s`, `step_ms`,
+`speedup_vs_compiled`), so that `f1_std`, `RNN48_split` or `calibration` are not taken for one."""
+
 # (pattern on the metric's path, absolute tolerance); the first match wins.
 TOLERANCES: list[tuple[str, float]] = [
     (r"(^|/)(runtime_s|command|package_version|config|commands|runtimes_s)(/|$)", math.inf),
-    (r"(_s|_ms|wall|time|timing|seconds|per_s|speedup|ratio|fraction|compile)", math.inf),
+    (rf"(^|[/_])({'|'.join(MACHINE_WORDS)})([/_]|$)", math.inf),
     (r"(^|/)vo_minus(/|$)", 0.02),  # a trained model's F1 minus a baseline's: trained
     (r"(^|/)(last_observed|last_observed_warped|model_free_tracker)(/|$)", 1e-4),
-    (r"(^|/)training/", math.inf),  # per-run summaries: steps and losses of the trajectory
+    # per-run summaries: steps and losses of the trajectory
+    (r"(^|/)(training|runs)/", math.inf),
     (r".", 0.02),
 ]
 """Absolute tolerance per metric path; F1 of a retrained model within 0.02 by default."""

@@ -1,6 +1,7 @@
 """experiments.reproduce: the comparison of a fresh run's metrics with the committed ones."""
 import copy
 import json
+import math
 import pathlib
 
 import pytest
@@ -83,6 +84,22 @@ def test_rerun_passes_only_the_experiments_flags_and_a_scratch_cache(
     assert seen["cmd"][1:5] == ["-m", f"experiments.{experiment}", "quick", "--out"]
     assert ("--ckpt-root" in seen["cmd"]) == has_ckpt_root
     assert seen["env"]["PREDICTIVE_SENSING_CACHE"] == str(tmp_path / "cache")
+
+
+def test_machine_measurements_are_told_apart_by_whole_words_of_the_name():
+    """Times, speeds and their ratios are not compared; a metric whose name only contains such
+    letters (`f1_std`, `RNN48_split`, `calibration`, `current_scan`) is."""
+    for path in ("runtime_s", "training/x/runs/0/train_wall_s", "tables/timing/a/step_ms",
+                 "tables/vs_pytorch/gru3vo_45_b1/speedup_vs_compiled",
+                 "tables/flop_floor/gru3vo_45_b1/fraction", "tables/paper_memory/x/peak_rss_mb",
+                 "info/models/VO/runs/0/best_step"):
+        assert reproduce.tolerance(path) == math.inf, path
+    for path, tol in (("curves/intel/GRU3_VO/f1_std/3", 0.02),
+                      ("curves/intersection/RNN48_split/f1_mean/0", 0.02),
+                      ("tables/calibration/single/ece", 0.02),
+                      ("episodes/current_scan/0/collided", 0.02),
+                      ("curves/intel/last_observed/f1_std/3", 1e-4)):
+        assert reproduce.tolerance(path) == tol, path
 
 
 def test_a_trained_model_minus_a_baseline_gets_the_trained_tolerance():
